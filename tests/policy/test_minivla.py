@@ -321,7 +321,7 @@ def test_train_command_on_a_lerobot_v3_dataset(frames, tmp_path):
     cfg = MiniVLAConfig()
     f_disk = vision_feature_cache(loaded, cfg, tmp_path / "c1", batch=5, progress=False)
     f_mem = vision_feature_cache(mem, cfg, tmp_path / "c2", batch=7, progress=False)
-    assert f_disk.shape == (12, 2, 16, 432)
+    assert f_disk.shape == (12, 2, cfg.vision_grid**2, 40 + 112)  # blocks 4 and 10
     np.testing.assert_allclose(np.asarray(f_disk, np.float32), np.asarray(f_mem, np.float32), rtol=2e-3, atol=2e-2)
     assert np.abs(np.asarray(f_disk[0], np.float32) - np.asarray(f_disk[6], np.float32)).max() > 0.1
     out = tmp_path / "ckpt"

@@ -29,14 +29,19 @@ class MiniVLAConfig:
     relative_dims: int = 6
 
     # ---- frozen vision encoder: EfficientNet-Lite0 (ImageNet), registry weights
-    vision_blocks: tuple[int, ...] = (10, 15)  # MBConv block outputs used (stride 16 and 32)
-    vision_grid: int = 4  # every used feature map is resized to grid x grid tokens
+    # MBConv block outputs used: block 4 (40 ch, stride 8) keeps the colours of small cubes,
+    # block 10 (112 ch, stride 16, natively 8x8 at 128 px) their shape and context.
+    vision_blocks: tuple[int, ...] = (4, 10)
+    vision_grid: int = 8  # every used feature map is resized to grid x grid tokens
     # ---- frozen text encoder: all-MiniLM-L6-v2 token states (384-d)
     text_max_tokens: int = 32  # incl. [CLS]/[SEP]; longer instructions are rejected
 
     # ---- trainable vision-language prefix (runs once per query)
     prefix_width: int = 192
     prefix_layers: int = 2
+    # FiLM (RT-1): the pooled instruction scales and shifts every vision token's channels,
+    # then a residual MLP, before the prefix transformer; language selects what to look at.
+    text_film: bool = True
     # ---- trainable flow-matching action expert (runs K x euler_steps times per query)
     expert_width: int = 128  # D, also the suffix-latent dimension
     expert_layers: int = 4  # each attends jointly over [final prefix tokens; chunk tokens]

@@ -2,8 +2,9 @@
 
 Prefix (runs once per query). Frozen EfficientNet-Lite0 grid tokens of every camera,
 frozen all-MiniLM-L6-v2 instruction tokens and the normalised 7-D state are projected to
-``prefix_width``, given learned position embeddings, and fused by a small bidirectional
-transformer. Each action-expert layer projects the final prefix tokens to its own keys
+``prefix_width``; the vision tokens are FiLM-modulated by the pooled instruction (RT-1's
+language-conditioned vision, so the colour words select which cube's tokens stand out);
+all get learned position embeddings and are fused by a small bidirectional transformer. Each action-expert layer projects the final prefix tokens to its own keys
 and values once per query (pi0's prefix KV cache); the K samples and all Euler steps of a
 query share them.
 
@@ -156,6 +157,10 @@ class MiniVLA(nn.Module):
         self.vision_norm = nn.LayerNorm(vision_dim)
         self.vision_proj = nn.Linear(vision_dim, wp)
         self.vision_pos = nn.Parameter(torch.zeros(n_cam, n_grid, wp))
+        if cfg.text_film:
+            self.film = nn.Linear(TEXT_DIM, 2 * wp)  # pooled text -> (gamma, beta), zero-initialised
+            self.film_norm = nn.LayerNorm(wp)
+            self.film_mlp = _MLP(wp, cfg.mlp_ratio)
         self.text_proj = nn.Linear(TEXT_DIM, wp)
         self.text_pos = nn.Parameter(torch.zeros(cfg.text_max_tokens, wp))
         self.state_proj = nn.Linear(cfg.state_dim, wp)
@@ -180,6 +185,8 @@ class MiniVLA(nn.Module):
                 nn.init.ones_(p)
             else:
                 nn.init.trunc_normal_(p, std=0.02, a=-0.04, b=0.04, generator=g)
+        if self.cfg.text_film:  # FiLM starts as the identity
+            nn.init.zeros_(self.film.weight)
         # Learned position embeddings start from sine-cosine tables at the scale of the
         # projected tokens, so where a token lies is visible from the first step.
         with torch.no_grad():
@@ -199,7 +206,14 @@ class MiniVLA(nn.Module):
         lt = text.shape[1]
         if lt > self.cfg.text_max_tokens:
             raise ValueError(f"{lt} text tokens exceed text_max_tokens={self.cfg.text_max_tokens}")
-        v = self.vision_proj(self.vision_norm(vision)) + self.vision_pos  # [B,n_cam,G,Wp]
+        v = self.vision_proj(self.vision_norm(vision))  # [B,n_cam,G,Wp]
+        if self.cfg.text_film:
+            m = text_mask[..., None].to(text.dtype)
+            pooled = (text * m).sum(1) / m.sum(1).clamp_min(1.0)  # MiniLM's sentence embedding
+            gamma, beta = self.film(pooled)[:, None, None, :].chunk(2, dim=-1)
+            v = v * (1 + gamma) + beta
+            v = v + self.film_mlp(self.film_norm(v))
+        v = v + self.vision_pos
         t = self.text_proj(text) + self.text_pos[:lt]
         s = self.state_proj(state)[:, None]
         x = torch.cat([v.reshape(b, -1, v.shape[-1]), t, s], dim=1)
