@@ -4,7 +4,11 @@ One query with K=1 and with K=8 samples, two 128x128 images; prints the median w
 CPU (thread) times and their ratios, and the load average: on a shared machine wall
 times include waiting for a core, the CPU times do not. Targets: K=1 <= 50 ms and K=8 <= 1.5 x K=1.
 
-    .venv/bin/python benchmarks/bench_policy.py [--ckpt CKPT] [--repeats 30]
+    .venv/bin/python benchmarks/bench_policy.py [--ckpt CKPT] [--repeats 30] [--bank BANK]
+
+With --bank (issue 5) it also times a *detection query*: K=8 samples plus the detector's
+update (pool the K latents, Eq. 2, threshold and trigger rule), side by side with the
+plain K=1 query, and prints the overhead ratio.
 
 Without --ckpt a randomly initialised network of the default configuration is timed (the
 cost does not depend on the weight values).
@@ -26,6 +30,7 @@ def main(argv=None) -> None:
     ap.add_argument("--ckpt", default=None, help="checkpoint dir or model.safetensors (default: untrained)")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--bank", default=None, help="detection bank of this policy: also time K=8 + detector update")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -42,20 +47,31 @@ def main(argv=None) -> None:
     )
     prompt = "pick up the red cube"
     policy.infer(obs, prompt, samples=1, noise=0)  # warm-up, fills the instruction cache
+    detector = task = None
+    if args.bank:
+        from corevla.detect import Detector, load_bank
 
-    def time_query(k: int) -> tuple[list[float], list[float]]:
+        bank = load_bank(args.bank)
+        detector, task = Detector(bank, keep_history=False), sorted(bank.tasks)[0]
+
+    def query(k: int, i: int, detect: bool) -> None:
+        out = policy.infer(obs, prompt, samples=k, noise=i)
+        if detect:
+            detector.update(out.latent, task)
+
+    def time_query(k: int, detect: bool = False) -> tuple[list[float], list[float]]:
         for _ in range(3):
-            policy.infer(obs, prompt, samples=k, noise=0)
+            query(k, 0, detect)
         wall, cpu = [], []
         for i in range(args.repeats):
             t, c = time.perf_counter(), time.thread_time()
-            policy.infer(obs, prompt, samples=k, noise=i)
+            query(k, i, detect)
             wall.append((time.perf_counter() - t) * 1000)
             cpu.append((time.thread_time() - c) * 1000)
         return wall, cpu
 
     # Interleave to share any background-load drift between the two settings.
-    w1, w8, c1, c8 = [], [], [], []
+    w1, w8, c1, c8, wd, cd = [], [], [], [], [], []
     for _ in range(3):
         wall, cpu = time_query(1)
         w1 += wall
@@ -63,6 +79,10 @@ def main(argv=None) -> None:
         wall, cpu = time_query(8)
         w8 += wall
         c8 += cpu
+        if detector is not None:
+            wall, cpu = time_query(8, detect=True)
+            wd += wall
+            cd += cpu
     med = statistics.median
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"policy {meta.name}  images {len(meta.image_keys)}x{h}x{w}  H={meta.chunk_length}  "
@@ -71,6 +91,10 @@ def main(argv=None) -> None:
     print(f"K=1: median {med(w1):.1f} ms wall (p90 {np.percentile(w1, 90):.1f}), {med(c1):.1f} ms CPU   target <= 50 ms")
     print(f"K=8: median {med(w8):.1f} ms wall (p90 {np.percentile(w8, 90):.1f}), {med(c8):.1f} ms CPU")
     print(f"ratio K=8 / K=1: {med(w8) / med(w1):.2f} wall, {med(c8) / med(c1):.2f} CPU   target <= 1.5")
+    if detector is not None:
+        print(f"K=8 + detector update: median {med(wd):.1f} ms wall, {med(cd):.1f} ms CPU; "
+              f"overhead vs plain K=1 query: {med(wd) / med(w1):.2f}x wall, {med(cd) / med(c1):.2f}x CPU; "
+              f"detector alone ~{med(cd) - med(c8):.2f} ms CPU")
 
 
 if __name__ == "__main__":

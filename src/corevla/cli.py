@@ -61,7 +61,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         a.policy, cells, a.episodes, a.seed_start, Path(a.out), method=a.method, camera_size=a.camera_size,
         max_seed_scan=a.seed_scan, workers=a.workers, backend=a.backend, address=a.address, validity=a.validity,
         validity_ref=a.validity_ref, manifest_only=a.manifest_only, quarantine=a.quarantine,
-        policy_server=a.policy_server, bank=a.bank, progress=not a.no_progress,
+        policy_server=a.policy_server, bank=a.bank, progress=not a.no_progress, record_latents=a.record_latents,
+        save_frames=a.save_frames,
     )  # fmt: skip
     if a.manifest_only:
         print(f"manifest written to {Path(a.out) / 'manifest.jsonl'}")
@@ -76,7 +77,7 @@ def _eval_manifest(a: argparse.Namespace) -> int:
     evaluate(
         "", [], 0, 0, Path(a.out), manifest=Path(a.manifest), workers=a.workers, backend=a.backend,
         address=a.address, quarantine=a.quarantine, policy_server=a.policy_server, progress=not a.no_progress,
-        manifest_only=a.manifest_only, bank=a.bank,
+        manifest_only=a.manifest_only, bank=a.bank, record_latents=a.record_latents, save_frames=a.save_frames,
     )  # fmt: skip
     if not a.manifest_only:
         print((Path(a.out) / "summary.md").read_text())
@@ -124,7 +125,7 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
 
     if a.bench != "langswitch":
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
-    path = calibrate(a.policy, Path(a.out), a.episodes_per_task, _csv(a.skills))
+    path = calibrate(a.policy, Path(a.out), a.episodes_per_task, _csv(a.skills), workers=a.workers)
     print(f"bank written to {path}")
     return 0
 
@@ -172,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--address", default=None, help="Ray cluster address (default: start one on this machine)")
     e.add_argument("--policy-server", default=None, help="ws://host:port of a shared `corevla serve` (bare method)")
     e.add_argument("--bank", default=None, help="detection bank (.npz from `corevla calibrate`) of the recovery methods")
+    e.add_argument("--record-latents", type=int, default=0, metavar="K",
+                   help="bare method: query K samples (executing sample 0) and save every query's suffix latents "
+                        "to OUT/latents/ for benchmarks/bench_detection.py (paper: K=8)")
+    e.add_argument("--save-frames", action="store_true",
+                   help="recovery methods: keep every recovery's anchor, imagined and probe frames (OUT/frames/)")
     e.add_argument("--quarantine", action="store_true", help="move corrupt/foreign records aside and rerun their episodes")
     e.add_argument("--no-progress", action="store_true")
     e.set_defaults(fn=cmd_eval)
@@ -212,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--episodes-per-task", type=int, default=50)
     c.add_argument("--skills", default="pick,push,pull,place,stack")
     c.add_argument("--out", required=True)
+    c.add_argument("--workers", type=int, default=1, help="rollout processes (the bank does not depend on it)")
     c.set_defaults(fn=cmd_calibrate)
 
     sub.add_parser("train", help="train the bundled minivla policy (see `corevla train --help`)", add_help=False)

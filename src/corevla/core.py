@@ -61,6 +61,21 @@ class RecoveryRecord:
     imagined_chunk_s: list[float] = field(default_factory=list)
     physical_steps: int = 0
     result: dict = field(default_factory=dict)
+    frames: list[str] = field(default_factory=list)  # PNGs written with --save-frames
+
+
+def write_strip(path, anchor_images: dict, imagined: list[dict], max_cols: int = 16) -> str:
+    """One PNG: per camera a row with the real anchor frame, then the imagined ticks
+    (every k-th, at most ``max_cols``). Returns the file name."""
+    import cv2
+
+    ticks = imagined[:: max(1, -(-len(imagined) // max_cols))] if imagined else []
+    rows = []
+    for cam in sorted(anchor_images):
+        cells = [anchor_images[cam]] + [t[cam] for t in ticks]
+        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0))) for c in cells], axis=1))
+    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(rows, axis=0), cv2.COLOR_RGB2BGR))
+    return path.name
 
 
 class CoReController:
@@ -81,6 +96,7 @@ class CoReController:
         self.name = policy.metadata.name.split("@")[0]
         self.n_exec = policy.metadata.executed_steps
         self._env = None
+        self.frames_dir = None  # Path: keep anchor, imagined and probe frames as PNGs there
 
     # ------------------------------------------------------------ episode
     def start(self, env, instruction, seed: int) -> None:
@@ -208,6 +224,7 @@ class CoReController:
             q_star, remainder = rollout.rejoin_q, rollout.remainder
             rec.rollout_ticks, rec.rollout_stop, rec.rejoin_offset = rollout.ticks, rollout.stop, rollout.rejoin_index
             rec.imagined_chunk_s.append((rollout.synth_s + rollout.policy_s) / max(rollout.ticks, 1))
+            self._save(rec, "imagined", af, rollout)
             displaced = displaced_set(live, rejoin, cfg)
             rec.displaced = displaced
             if self.variant == "core-no-subset":
@@ -221,6 +238,13 @@ class CoReController:
         rec.restore = list(subset)
         rec.planning_s = time.perf_counter() - t0
         self._start_realign(rec, anchor, rejoin, q_star, subset, remainder)
+
+    def _save(self, rec: RecoveryRecord, what: str, af: TraceFrame, rollout: Rollout) -> None:
+        if self.frames_dir is None:
+            return
+        self.frames_dir.mkdir(parents=True, exist_ok=True)
+        path = self.frames_dir / f"recovery{len(self.recoveries)}_{what}.png"
+        rec.frames.append(write_strip(path, af.obs.images, rollout.images))
 
     def _start_realign(self, rec, anchor, rejoin, q_star, subset, remainder) -> None:
         self._current, self._anchor, self._remainder = rec, anchor, remainder
@@ -241,7 +265,7 @@ class CoReController:
         self.synth.set_anchor(af.obs.frames, self.labels, af.scene.qpos, dict(af.scene.objects))
         gen = torch.Generator().manual_seed(POLICY_SEED_OFFSET + self.seed + 7919 * len(self.recoveries))
         return imagine(self.policy, self._synth_fn(), self.emb.tcp_of, anchor.q, objects, self.prompt,
-                       self.emb.half_extents(), self.config, gen)
+                       self.emb.half_extents(), self.config, gen, keep_images=self.frames_dir is not None)
 
     def _select(self, anchor, rejoin, live, displaced, forced, rollout, rec) -> SubsetChoice:
         def probe(S):
@@ -249,6 +273,7 @@ class CoReController:
             t = time.perf_counter()
             r = self._imagine(anchor, hybrid)
             rec.imagined_chunk_s.append((time.perf_counter() - t) / max(r.ticks, 1))
+            self._save(rec, "probe_" + ("-".join(sorted(S)) or "none"), self.trace[anchor.index], r)
             return r.arm_path()
 
         return select_subset(displaced, forced, rollout.arm_path(), probe, self.config)

@@ -43,3 +43,24 @@ def test_a_method_without_a_controller_is_reported_not_stored(tmp_path):
     assert "ValueError" in (tmp_path / "errors.log").read_text()  # the controller factory refused it
     assert not (tmp_path / "episodes.jsonl").exists() or (tmp_path / "episodes.jsonl").read_text() == ""
     assert RunError  # the CLI turns these into a non-zero exit
+
+
+def test_record_latents_writes_every_query_of_a_bare_policy_episode(tmp_path):
+    import numpy as np
+
+    man = build_manifest("minivla-untrained", ["bare"], [Cell("push", None)], 1, m_a=None, validity="static",
+                         camera_size=128)
+    pool = make_pool("local", 1)
+    try:
+        s = run_manifest(man, tmp_path, pool, progress=False, record_latents=2)
+    finally:
+        pool.close()
+    (rec,) = s.records
+    assert rec["samples"] == 2
+    z = np.load(tmp_path / "latents" / rec["latents_file"])
+    n_queries = -(-rec["steps"] // 8)  # one query per executed prefix of N = 8 actions
+    assert z["latents"].shape == (n_queries, 2, 128) and np.isfinite(z["latents"]).all()
+    assert list(z["tasks"]) == ["push"] * n_queries and int(z["switch_query"]) == -1
+    assert str(z["episode_id"]) == rec["episode_id"]
+    # the two samples of a query differ (independent flow noise), the queries differ too
+    assert not np.allclose(z["latents"][:, 0], z["latents"][:, 1])

@@ -15,7 +15,7 @@ import pytest
 pytestmark = pytest.mark.sim
 
 
-def test_core_loop_recovers_and_records_every_stage():
+def test_core_loop_recovers_and_records_every_stage(tmp_path):
     from corevla.bench.episode import run_episode
     from corevla.config import CoReConfig
     from corevla.core import CoReController
@@ -33,6 +33,7 @@ def test_core_loop_recovers_and_records_every_stage():
                     conformal=False, extra=dict(action_std=[0.5] * 7), progress=False)
     env = LangSwitchEnv(camera_size=128)  # minivla's image size
     core = CoReController(pol, bank, dataclasses.replace(CoReConfig(), refractory_queries=2))  # short refractory
+    core.frames_dir = tmp_path / "frames"  # what `corevla eval --save-frames` sets
     m_a = dict(pick=132, push=60, pull=55, place=144, stack=310)
     for seed in range(10):
         spec = dataclasses.replace(make_spec(seed, "pick-push", "shallow", m_a), cap=90)
@@ -46,6 +47,9 @@ def test_core_loop_recovers_and_records_every_stage():
     assert first["trigger_step"] > spec.switch_tick
     assert first["anchor_kind"] in ("onset", "start", "fallback")
     assert first["rollout_stop"] in ("contact", "cap", "wall") or first["rollout_stop"].startswith("synthesis failed")
+    if not first["rollout_stop"].startswith("synthesis failed"):  # anchor + imagined (+ probe) strips kept
+        assert first["frames"][0] == "recovery0_imagined.png"
+        assert all((tmp_path / "frames" / f).stat().st_size > 1000 for f in first["frames"])
     assert first["physical_steps"] > 0 and rec["recovery_steps"] == sum(r["physical_steps"] for r in rec["recoveries"])
     assert rec["steps"] == spec.cap + rec["recovery_steps"]  # the cap counts policy steps only
     assert first["result"]["arm_ok"] in (True, False) and "interventions" in first["result"]

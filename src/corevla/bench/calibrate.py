@@ -22,39 +22,75 @@ from corevla.envs.langswitch.instructions import SKILLS
 BANK_SEEDS = (0, 500)
 
 
-def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: list[str] | None = None,
-              config: CoReConfig | None = None, seed_range: tuple[int, int] = BANK_SEEDS):
+_W: dict = {}
+
+
+def _init_worker(policy_name: str, samples: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)
     from corevla.bench.controllers import PolicyController
-    from corevla.bench.episode import run_episode
-    from corevla.detect import fit_bank
     from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.policy.registry import load_policy
+
+    _W["ctrl"] = PolicyController(load_policy(policy_name), samples=samples, record_latents=True)
+    _W["env"] = LangSwitchEnv()
+
+
+def _rollout(job: tuple[str, int]):
+    """One bare rollout; (skill, seed, success, latents [T, K, D], executed actions)."""
+    from corevla.bench.episode import run_episode
     from corevla.envs.langswitch.pairs import make_spec
+
+    skill, seed = job
+    ctrl = _W["ctrl"]
+    rec = run_episode(_W["env"], ctrl, make_spec(seed, skill, None, None))
+    if not rec["success"]:
+        return skill, seed, False, None, None
+    return skill, seed, True, np.stack(ctrl.latents), np.concatenate(ctrl.executed)
+
+
+def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: list[str] | None = None,
+              config: CoReConfig | None = None, seed_range: tuple[int, int] = BANK_SEEDS, workers: int = 1):
+    """Roll out, keep the first ``episodes_per_task`` successes per skill in seed order
+    (the same bank for any number of ``workers``), fit and save the bank."""
+    import multiprocessing as mp
+
+    from corevla.detect import fit_bank
     from corevla.policy.registry import load_policy
 
     config = config or CoReConfig()
     skills = list(skills or SKILLS)
-    policy = load_policy(policy_name)
-    ctrl = PolicyController(policy, samples=config.detection_samples, record_latents=True)
-    env = LangSwitchEnv()
+    meta = load_policy(policy_name).metadata
     episodes: dict[str, list[np.ndarray]] = {s: [] for s in skills}
     seeds: dict[str, list[int]] = {s: [] for s in skills}
     actions: list[np.ndarray] = []
     tried = 0
     bar = tqdm(total=episodes_per_task * len(skills), desc=f"bank {policy_name}", unit="ep")
-    for skill in skills:
-        for seed in range(*seed_range):
-            if len(episodes[skill]) >= episodes_per_task:
-                break
-            rec = run_episode(env, ctrl, make_spec(seed, skill, None, None))
-            tried += 1
-            if rec["success"]:
-                actions.extend(ctrl.executed)
-                episodes[skill].append(np.stack(ctrl.latents))
-                seeds[skill].append(seed)
-                bar.update(1)
-            bar.set_postfix(skill=skill, tried=tried)
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(policy_name, config.detection_samples)) as pool:
+        for skill in skills:
+            seed_iter = iter(range(*seed_range))
+            window: list = []  # in-flight rollouts of this skill, oldest seed first
+            while len(episodes[skill]) < episodes_per_task:
+                while len(window) < 2 * workers:
+                    seed = next(seed_iter, None)
+                    if seed is None:
+                        break
+                    window.append(pool.apply_async(_rollout, ((skill, seed),)))
+                if not window:
+                    break  # seed range exhausted
+                _, seed, ok, lat, act = window.pop(0).get()
+                tried += 1
+                if ok:
+                    actions.append(act)
+                    episodes[skill].append(lat)
+                    seeds[skill].append(seed)
+                    bar.update(1)
+                bar.set_postfix(skill=skill, tried=tried)
+            for r in window:  # seeds past the last needed success: finished, not used
+                r.wait()
     bar.close()
-    env.close()
     short = {s: len(v) for s, v in episodes.items() if len(v) < episodes_per_task}
     if short:
         tqdm.write(f"warning: fewer successful episodes than asked in seeds {seed_range}: {short}")
@@ -62,7 +98,8 @@ def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: 
         raise RuntimeError(f"{policy_name} succeeded in no calibration rollout: a bank needs successful episodes")
     action_std = np.concatenate(actions).std(axis=0)  # in-distribution action std (Eq. 3 sigma)
     bank = fit_bank(
-        episodes, policy.metadata.name, policy.metadata.latent_dim, config.detection_samples, config,
-        seeds_by_task=seeds, extra=dict(action_std=action_std.tolist(), bench="langswitch", seeds=list(seed_range)),
+        episodes, meta.name, meta.latent_dim, config.detection_samples, config,
+        seeds_by_task=seeds, extra=dict(action_std=action_std.tolist(), bench="langswitch", seeds=list(seed_range),
+                                        tried=tried),
     )
     return bank.save(out)

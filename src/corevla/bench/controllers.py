@@ -63,6 +63,7 @@ class PolicyController:
         self.latents: list[np.ndarray] = []  # [K, D] per query when record_latents
         self.executed: list[np.ndarray] = []  # [N, A] executed chunk prefix per query
         self.prompts: list[str] = []
+        self.tasks: list[str] = []  # skill of the instruction each query was issued under
 
     def start(self, env: LangSwitchEnv, instruction: Instruction, seed: int) -> None:
         import torch
@@ -70,7 +71,7 @@ class PolicyController:
         self.env, self.instruction = env, instruction
         self.gen = torch.Generator().manual_seed(self.POLICY_SEED_OFFSET + seed)
         self.queue = []
-        self.latents, self.executed, self.prompts = [], [], []
+        self.latents, self.executed, self.prompts, self.tasks = [], [], [], []
 
     def switch(self, instruction: Instruction) -> None:
         self.instruction = instruction  # the frozen policy just sees the new prompt
@@ -82,6 +83,7 @@ class PolicyController:
             self.latents.append(np.asarray(out.latent))
             self.executed.append(np.asarray(out.actions[0, : self.n_exec]))
             self.prompts.append(self.instruction.text)
+            self.tasks.append(self.instruction.skill)
         return out
 
     def act(self) -> np.ndarray:

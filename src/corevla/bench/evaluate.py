@@ -49,6 +49,8 @@ def evaluate(
     policy_server: str | None = None,
     bank: str | Path | None = None,
     progress: bool = True,
+    record_latents: int = 0,
+    save_frames: bool = False,
 ) -> list[dict]:
     """Run the manifest (given, or built from the cells) into ``out``; records in manifest order."""
     from corevla.bench.runner import RunError, make_pool, run_lock, run_manifest, say, validity_pass
@@ -87,7 +89,8 @@ def evaluate(
 
                 install_manifest(man, out)
                 return []
-            summary = run_manifest(man, out, pool, quarantine=quarantine, progress=progress, bank=bank)
+            summary = run_manifest(man, out, pool, quarantine=quarantine, progress=progress, bank=bank,
+                                   record_latents=record_latents, save_frames=save_frames)
             (out / "summary.md").write_text(summary_markdown(summary.records))
             if summary.errors:
                 raise RunError(

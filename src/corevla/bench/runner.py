@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ctypes
 import fcntl
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -32,6 +33,7 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from corevla.bench.manifest import (
@@ -126,6 +128,23 @@ class EpisodeWorker:
             self.controllers[key] = ctl
         return self.controllers[key]
 
+    def _latent_controller(self, policy: str, samples: int):
+        """The bare policy with K samples per query (it executes sample 0) recording the
+        suffix latents, for offline detection studies (``corevla eval --record-latents``)."""
+        key = (policy, f"bare+latents{samples}", None)
+        if key not in self.controllers:
+            from corevla.bench.controllers import PolicyController
+            from corevla.policy.registry import load_policy
+
+            if self.policy_server:
+                from corevla.policy.remote import RemotePolicy
+
+                pol = RemotePolicy(self.policy_server)
+            else:
+                pol = load_policy(policy)
+            self.controllers[key] = PolicyController(pol, samples=samples, record_latents=True)
+        return self.controllers[key]
+
     def run(self, task: dict) -> dict:
         from corevla.bench.episode import run_episode
 
@@ -133,8 +152,23 @@ class EpisodeWorker:
             ep = ManifestEpisode.from_json(task["line"])
             spec = ep.spec()
             bank = task.get("bank") if ep.method != "bare" else None
-            ctl = self._controller(ep.policy, ep.method, bank)
+            latents_dir = task.get("latents") if ep.method == "bare" and ep.policy != "expert" else None
+            if latents_dir:
+                ctl = self._latent_controller(ep.policy, int(task.get("samples", 8)))
+            else:
+                ctl = self._controller(ep.policy, ep.method, bank)
+            frames = None
+            if task.get("frames") and hasattr(ctl, "frames_dir"):
+                frames = Path(task["frames"]) / episode_key(ep.id)
+                ctl.frames_dir = frames
             rec = run_episode(self._env(ep.camera_size), ctl, spec, method=ep.method)
+            if frames is not None:
+                ctl.frames_dir = None
+                if frames.is_dir():
+                    rec["frames_dir"] = f"frames/{frames.name}"
+            if latents_dir:
+                rec["latents_file"] = save_latents(Path(latents_dir), ep, ctl, spec)
+                rec["samples"] = ctl.samples
             if rec["policy"] != ep.policy:  # e.g. a checkpoint folder whose policy calls itself "pi0"
                 rec["policy_name"], rec["policy"] = rec["policy"], ep.policy
             rec.update(episode_id=ep.id, policy_seed=ep.policy_seed, config_hash=ep.config_hash, camera_size=ep.camera_size)
@@ -154,6 +188,26 @@ class EpisodeWorker:
         if self.env is not None:
             self.env.close()
             self.env = None
+
+
+def episode_key(episode_id: str) -> str:
+    """A file-name-safe key of an episode id (latents and frames of that episode)."""
+    return hashlib.blake2b(episode_id.encode(), digest_size=10).hexdigest()
+
+
+def save_latents(folder: Path, ep: "ManifestEpisode", ctl, spec) -> str:
+    """Write one episode's per-query suffix latents [T, K, D], the task of each query's
+    instruction and the first query under the switched instruction to FOLDER/<id>.npz
+    (atomically: a killed worker leaves no half file). Returns the file name."""
+    folder.mkdir(parents=True, exist_ok=True)
+    name = episode_key(ep.id) + ".npz"
+    new = spec.new.text if spec.new is not None else None
+    switch_query = next((i for i, p in enumerate(ctl.prompts) if new is not None and p == new), -1)
+    tmp = folder / f".{name}.{os.getpid()}.tmp.npz"
+    np.savez(tmp, latents=np.stack(ctl.latents).astype(np.float32) if ctl.latents else np.zeros((0, 1, 1), np.float32),
+             tasks=np.array(ctl.tasks), switch_query=np.int64(switch_query), episode_id=np.array(ep.id))
+    os.replace(tmp, folder / name)
+    return name
 
 
 def _jsonable(o):
@@ -556,8 +610,16 @@ def run_manifest(
     max_errors: int = 5,
     on_record: Callable[[dict], None] | None = None,
     bank: str | Path | None = None,
+    record_latents: int = 0,
+    save_frames: bool = False,
 ) -> RunSummary:
     """Run every episode of ``manifest`` not yet in ``out/episodes.jsonl``.
+
+    ``record_latents`` = K > 0: bare episodes of a learned policy query K samples (they
+    execute sample 0) and write their suffix latents to ``out/latents/`` (see
+    :func:`save_latents`), for ``benchmarks/bench_detection.py``. ``save_frames``: the
+    recovery methods keep each recovery's anchor, imagined and probe frames as PNG strips
+    in ``out/frames/<episode key>/`` (the record's ``frames_dir``).
 
     ``bank``: the detection bank of the recovery methods (default: the manifest header's),
     checked against the ``bank_hash`` of their lines.
@@ -614,7 +676,11 @@ def run_manifest(
 
     try:
         bank_arg = str(Path(bank).resolve()) if bank is not None else None
-        pool.map([{"kind": "episode", "tid": e.id, "line": e.to_json(), "bank": bank_arg} for e in todo], on_result, on_error)
+        extra = {"latents": str((out / "latents").resolve()), "samples": int(record_latents)} if record_latents else {}
+        if save_frames:
+            extra["frames"] = str((out / "frames").resolve())
+        pool.map([{"kind": "episode", "tid": e.id, "line": e.to_json(), "bank": bank_arg, **extra} for e in todo],
+                 on_result, on_error)
     finally:
         bar.close()
     records = [done[e.id] for e in manifest.episodes if e.id in done]

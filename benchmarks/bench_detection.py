@@ -1,0 +1,116 @@
+"""Detection benchmark (issue 5) on recorded rollouts of the bundled policy.
+
+Reads the suffix latents that ``corevla eval --method bare --record-latents 8`` saved
+(unswitched No-Switch runs and switch-pair runs, at seeds disjoint from the bank's 0-500),
+replays them through the detector for both threshold kinds (fixed 0.95 quantile and the
+functional conformal band) and prints/writes:
+
+* false triggers in the unswitched episodes;
+* per switch pair and timing: trigger rate after the switch, median / p90 delay in
+  queries, and the AUROC of s_t separating post-switch from pre-switch queries;
+* ``scores.png``: s_t against time with tau_k for a few switch episodes.
+
+Task of a query (docs/detection.md): the current instruction's task, i.e. after the
+switch the new task's bank scores the query.
+
+    .venv/bin/python benchmarks/bench_detection.py --bank BANK.npz --runs DIR [DIR ...] --out OUT
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from corevla.detect import load_bank
+from corevla.detect.evaluate import LabelledEpisode, compare_thresholds, format_comparison, plot_scores, summarize
+
+
+def load_episodes(dirs: list[Path]) -> tuple[list[LabelledEpisode], list[dict]]:
+    """Episodes with latents from eval folders; ``(episode, record)`` pairs, valid only."""
+    eps, recs = [], []
+    for d in dirs:
+        for line in (d / "episodes.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            if not rec.get("valid") or not rec.get("latents_file"):
+                continue
+            z = np.load(d / "latents" / rec["latents_file"])
+            sq = int(z["switch_query"])
+            if rec["switch_tick"] is not None and sq < 0:
+                continue  # episode ended before a query under the new instruction
+            lat = z["latents"]
+            eps.append(LabelledEpisode(lat, tuple(str(t) for t in z["tasks"]), None if sq < 0 else sq,
+                                       name=f"{rec['task']} {rec['timing'] or ''} seed {rec['seed']}".strip()))
+            recs.append(rec)
+    return eps, recs
+
+
+def per_cell(traces, recs) -> dict[tuple[str, str], dict]:
+    cells = defaultdict(list)
+    for tr, rec in zip(traces, recs):
+        if tr.switch_query is not None:
+            cells[(rec["task"], rec["timing"])].append(tr)
+    return {k: summarize(v) for k, v in sorted(cells.items())}
+
+
+def markdown(metrics, cells_by_kind, n_unswitched) -> str:
+    kinds = list(metrics)
+    out = ["| metric | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
+    for r in metrics[kinds[0]]:
+        vals = [metrics[k][r] for k in kinds]
+        out.append(f"| {r} | " + " | ".join(f"{v:d}" if isinstance(v, int) else f"{v:.3f}" for v in vals) + " |")
+    out += ["", f"Unswitched episodes: {n_unswitched}.", ""]
+    for k in kinds:
+        out += [f"### Per cell, threshold = {k}", "",
+                "| pair | timing | n | trigger rate after switch | delay median | delay p90 | AUROC s_t |",
+                "|---|---|---|---|---|---|---|"]
+        for (pair, timing), m in cells_by_kind[k].items():
+            out.append(f"| {pair} | {timing} | {m['n_switched']} | {m['trigger_rate_after_switch']:.2f} | "
+                       f"{m['delay_median']:.1f} | {m['delay_p90']:.1f} | {m['auroc_score']:.3f} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bank", required=True)
+    ap.add_argument("--runs", nargs="+", required=True, help="eval folders written with --record-latents")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--plot-episodes", type=int, default=4)
+    a = ap.parse_args(argv)
+    bank = load_bank(a.bank)
+    eps, recs = load_episodes([Path(d) for d in a.runs])
+    if not eps:
+        raise SystemExit(f"no episodes with latents in {a.runs}: run `corevla eval --record-latents 8` first")
+    metrics, traces = compare_thresholds(bank, eps)
+    cells = {k: per_cell(traces[k], recs) for k in traces}
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    n_un = sum(1 for e in eps if e.switch_query is None)
+    md = markdown(metrics, cells, n_un)
+    (out / "detection.md").write_text(md)
+    (out / "detection.json").write_text(json.dumps(
+        {"overall": metrics, "cells": {k: {f"{p}/{t}": m for (p, t), m in v.items()} for k, v in cells.items()}},
+        indent=1, default=float))
+    # a few switch episodes, one per family of pair, for the picture
+    picked, seen = [], set()
+    for i, (e, rec) in enumerate(zip(eps, recs)):
+        if e.switch_query is not None and rec.get("family") not in seen:
+            seen.add(rec.get("family"))
+            picked.append(i)
+        if len(picked) >= a.plot_episodes:
+            break
+    if picked:
+        shown = [traces["quantile"][i] for i in picked] + [traces["conformal"][picked[0]]]  # one with the band
+        plot_scores(shown, out / "scores.png", title=f"suffix OOD score of {bank.policy_name} on switch episodes")
+    print(format_comparison(metrics))
+    print(f"\nunswitched episodes: {n_un}; switched: {len(eps) - n_un}")
+    print(f"wrote {out / 'detection.md'}, {out / 'detection.json'}" + (f", {out / 'scores.png'}" if picked else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
