@@ -62,7 +62,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         max_seed_scan=a.seed_scan, workers=a.workers, backend=a.backend, address=a.address, validity=a.validity,
         validity_ref=a.validity_ref, manifest_only=a.manifest_only, quarantine=a.quarantine,
         policy_server=a.policy_server, bank=a.bank, progress=not a.no_progress, record_latents=a.record_latents,
-        save_frames=a.save_frames,
+        save_frames=a.save_frames, only_methods=_csv(a.only_method) if a.only_method else None,
     )  # fmt: skip
     if a.manifest_only:
         print(f"manifest written to {Path(a.out) / 'manifest.jsonl'}")
@@ -78,6 +78,7 @@ def _eval_manifest(a: argparse.Namespace) -> int:
         "", [], 0, 0, Path(a.out), manifest=Path(a.manifest), workers=a.workers, backend=a.backend,
         address=a.address, quarantine=a.quarantine, policy_server=a.policy_server, progress=not a.no_progress,
         manifest_only=a.manifest_only, bank=a.bank, record_latents=a.record_latents, save_frames=a.save_frames,
+        only_methods=_csv(a.only_method) if a.only_method else None,
     )  # fmt: skip
     if not a.manifest_only:
         print((Path(a.out) / "summary.md").read_text())
@@ -103,8 +104,8 @@ def cmd_mincomp(a: argparse.Namespace) -> int:
 def cmd_demo(a: argparse.Namespace) -> int:
     from corevla.bench.demo import run_demo
 
-    path = run_demo(Path(a.out), pair=a.pair, timing=a.timing, seed=a.seed)
-    print(f"demo video written to {path}")
+    path = run_demo(Path(a.out), pair=a.pair, timing=a.timing, seed=a.seed, policy=a.policy, bank=a.bank)
+    print(f"demo report written to {path} (video: {path.parent / 'side_by_side.mp4'})")
     return 0
 
 
@@ -176,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--record-latents", type=int, default=0, metavar="K",
                    help="bare method: query K samples (executing sample 0) and save every query's suffix latents "
                         "to OUT/latents/ for benchmarks/bench_detection.py (paper: K=8)")
+    e.add_argument("--only-method", default=None,
+                   help="comma list: run only these methods' rows of the manifest now; rerun with the others later")
     e.add_argument("--save-frames", action="store_true",
                    help="recovery methods: keep every recovery's anchor, imagined and probe frames (OUT/frames/)")
     e.add_argument("--quarantine", action="store_true", help="move corrupt/foreign records aside and rerun their episodes")
@@ -195,11 +198,15 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--skills", default="pick,push,pull,place,stack")
     m.set_defaults(fn=cmd_mincomp)
 
-    d = sub.add_parser("demo", help="run the demo episode and write a video")
+    from corevla.bench.demo import DEMO_PAIR, DEMO_SEED, DEMO_TIMING
+
+    d = sub.add_parser("demo", help="one switch episode, bare and with CoRe: videos, imagined frames, HTML page")
     d.add_argument("--out", default="out/demo")
-    d.add_argument("--pair", default="pick-push")
-    d.add_argument("--timing", default="mid")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--pair", default=DEMO_PAIR)
+    d.add_argument("--timing", default=DEMO_TIMING)
+    d.add_argument("--seed", type=int, default=DEMO_SEED)
+    d.add_argument("--policy", default="minivla")
+    d.add_argument("--bank", default=None, help="detection bank (default: the one shipped with the bundled policy)")
     d.set_defaults(fn=cmd_demo)
 
     r = sub.add_parser("data", help="record scripted-expert demonstrations (LeRobot v3 dataset)")

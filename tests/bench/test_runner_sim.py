@@ -64,3 +64,18 @@ def test_record_latents_writes_every_query_of_a_bare_policy_episode(tmp_path):
     assert str(z["episode_id"]) == rec["episode_id"]
     # the two samples of a query differ (independent flow noise), the queries differ too
     assert not np.allclose(z["latents"][:, 0], z["latents"][:, 1])
+
+
+def test_only_method_runs_a_subset_of_a_shared_manifest(tmp_path):
+    from corevla.bench.manifest import ManifestError
+
+    man = build_manifest("expert", ["bare", "no-such-method"], [Cell("pick", None)], 1, m_a=None, validity="static",
+                         camera_size=64)
+    pool = make_pool("local", 1)
+    try:
+        s = run_manifest(man, tmp_path, pool, progress=False, only_methods=["bare"])
+        assert s.ran == 1 and [r["method"] for r in s.records] == ["bare"] and not s.errors
+        with pytest.raises(ManifestError, match="not in the manifest's methods"):
+            run_manifest(man, tmp_path, pool, progress=False, only_methods=["core"])
+    finally:
+        pool.close()

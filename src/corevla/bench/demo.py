@@ -1,51 +1,141 @@
-"""The demo: one LangSwitch switch episode, written as a video.
+"""``make demo``: one LangSwitch switch episode with the bundled policy, bare and with CoRe.
 
-Until the CoRe recovery loop lands this drives the scripted expert, which re-plans for
-the new instruction at the switch tick. The video shows the third-person render and the
-policy's two cameras side by side, with the active instruction.
+Both runs share the environment seed and the policy seed (10^6 + seed), so they are the
+same episode until CoRe's first trigger. Written to ``OUT/``:
+
+- ``side_by_side.mp4``: third-person view and the policy's two cameras, bare (left) and
+  CoRe (right), with the active instruction and the phase (policy / recovering);
+- ``recovery*_imagined.png`` / ``recovery*_probe_*.png``: the real anchor frame, then the
+  synthesized observations the frozen policy was rolled out on (base row, wrist row);
+- ``scores.png``: the suffix OOD score s_t against tau_k over the CoRe episode;
+- ``bare.json``, ``core.json``: the two episode records; ``index.html`` links everything.
 """
 
 from __future__ import annotations
 
+import html
 import json
 from pathlib import Path
 
-import cv2
-import imageio.v2 as imageio
 import numpy as np
 
-from corevla.bench.controllers import ExpertController
-from corevla.bench.episode import run_episode
-from corevla.envs.langswitch.pairs import load_min_completion, make_spec
+DEMO_PAIR, DEMO_TIMING, DEMO_SEED = "pick-push", "mid", 0  # see docs/results.md: bare fails, CoRe recovers
 
 
-def _frame(env, label: str) -> np.ndarray:
+def _frame(env, label: str, phase: str) -> np.ndarray:
+    import cv2
+
     view = env.render_human()[..., :3]
     obs = env.observe()
     h = view.shape[0] // 2
     cams = [cv2.resize(obs.images[k], (h, h), interpolation=cv2.INTER_AREA) for k in ("base", "wrist")]
     frame = np.concatenate([view, np.concatenate(cams, 0)], 1).copy()
+    color = (255, 200, 0) if phase != "policy" else (255, 255, 255)
     cv2.putText(frame, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(frame, phase, (6, 34), cv2.FONT_HERSHEY_SIMPLEX, 0.42, color, 1, cv2.LINE_AA)
     return frame
 
 
-def run_demo(out: Path, pair: str = "pick-push", timing: str = "mid", seed: int = 0, every: int = 3) -> Path:
-    from corevla.envs.langswitch.env import LangSwitchEnv
+def _rollout(env, controller, spec, method: str, every: int):
+    from corevla.bench.episode import run_episode
 
-    out.mkdir(parents=True, exist_ok=True)
-    env = LangSwitchEnv(camera_size=128, human_render=True)
-    spec = make_spec(seed, pair, timing, load_min_completion("expert"))
     frames: list[np.ndarray] = []
 
     def hook(e, step):
         if step % every == 0:
-            frames.append(_frame(e, f"t={step:3d}  {e.instruction.text}"))
+            phase = "CoRe: recovering" if getattr(controller, "in_recovery", False) else "policy"
+            frames.append(_frame(e, f"{method}  t={step:3d}  {e.instruction.text}", phase))
 
-    rec = run_episode(env, ExpertController(), spec, on_step=hook)
-    frames.append(_frame(env, f"t={rec['steps']:3d}  success={rec['success']}"))
-    env.close()
-    path = out / f"demo_{pair}_{timing}_seed{seed}.mp4"
-    imageio.mimwrite(path, frames, fps=20 // every * 2, codec="libx264", quality=7, macro_block_size=8)
-    imageio.imwrite(out / "demo_last_frame.png", frames[-1])
-    (out / "demo_episode.json").write_text(json.dumps(rec, indent=2))
+    rec = run_episode(env, controller, spec, method=method, on_step=hook)
+    frames.append(_frame(env, f"{method}  t={rec['steps']:3d}  success={rec['success']}", "end"))
+    return rec, frames
+
+
+def _side_by_side(a: list[np.ndarray], b: list[np.ndarray]) -> list[np.ndarray]:
+    n = max(len(a), len(b))
+    a = a + [a[-1]] * (n - len(a))
+    b = b + [b[-1]] * (n - len(b))
+    sep = np.full((a[0].shape[0], 6, 3), 40, np.uint8)
+    return [np.concatenate([x, sep, y], 1) for x, y in zip(a, b)]
+
+
+def _score_plot(detector, spec, out: Path) -> Path | None:
+    from corevla.detect.evaluate import EpisodeTrace, plot_scores
+
+    hist = detector.history
+    if not hist:
+        return None
+    switch_q = next((r.query_index for r in hist if r.task == spec.new.skill), None) if spec.new else None
+    tr = EpisodeTrace(
+        name=f"{spec.task} {spec.timing} seed {spec.seed} (CoRe)", kind=detector.kind,
+        scores=np.array([r.score for r in hist]), thresholds=np.array([r.threshold for r in hist]),
+        tasks=tuple(r.task for r in hist), switch_query=switch_q,
+        events=tuple(r.event for r in hist if r.event is not None),
+    )
+    return plot_scores([tr], out / "scores.png")
+
+
+def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path | None) -> Path:
+    def row(k, f=lambda v: v):
+        return f"<tr><td>{k}</td><td>{html.escape(str(f(bare.get(k))))}</td><td>{html.escape(str(f(core.get(k))))}</td></tr>"
+
+    recs = "".join(
+        f"<li>trigger at step {r['trigger_step']} (s_t={r['trigger_score']:.1f}); anchor step {r['anchor_step']} "
+        f"({r['anchor_kind']}); imagined {r['rollout_ticks']} ticks, stop: {html.escape(r['rollout_stop'])}; "
+        f"displaced {r['displaced']}, restored {r['restore']}; planning {r['planning_s']:.2f} s, "
+        f"{r['physical_steps']} physical steps</li>"
+        for r in core.get("recoveries", [])
+    )
+    imgs = "".join(f'<figure><img src="{s}" alt="{s}"><figcaption>{s}</figcaption></figure>' for s in strips)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>corevla demo</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:auto}} img,video{{max-width:100%}}
+table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:3px 8px}}</style></head><body>
+<h1>CoRe demo: {html.escape(spec.task)} ({html.escape(str(spec.timing))}), seed {spec.seed}</h1>
+<p>Instruction <b>{html.escape(spec.old.text)}</b> switches to <b>{html.escape(spec.new.text)}</b> at policy step
+{spec.switch_tick}. Same frozen policy and seeds on both sides; left bare, right wrapped by CoRe.</p>
+<video src="side_by_side.mp4" controls loop muted autoplay></video>
+<table><tr><th></th><th>bare</th><th>CoRe</th></tr>{row("success")}{row("steps")}{row("n_recoveries")}
+{row("n_restored")}{row("planning_s")}{row("physical_s")}</table>
+<h2>Recoveries</h2><ul>{recs or "<li>none</li>"}</ul>
+<h2>Detection score</h2>{'<img src="scores.png" alt="scores">' if plot else "<p>no queries</p>"}
+<h2>Imagined continuations (first column: the real anchor frame)</h2>{imgs or "<p>none saved</p>"}
+</body></html>"""
+    path = out / "index.html"
+    path.write_text(page)
     return path
+
+
+def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: int = DEMO_SEED,
+             policy: str = "minivla", bank: str | Path | None = None, every: int = 3) -> Path:
+    import imageio.v2 as imageio
+
+    from corevla.bench.controllers import PolicyController
+    from corevla.core import CoReController
+    from corevla.detect import load_bank
+    from corevla.envs.langswitch.pairs import load_min_completion, make_spec
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.policy.minivla.weights import BUNDLED_BANK
+    from corevla.policy.registry import load_policy
+
+    out.mkdir(parents=True, exist_ok=True)
+    pol = load_policy(policy)
+    bank_path = Path(bank) if bank is not None else BUNDLED_BANK
+    if not bank_path.is_file():
+        raise FileNotFoundError(f"no detection bank at {bank_path}: make one with `corevla calibrate --policy {policy}`")
+    spec = make_spec(seed, pair, timing, load_min_completion(policy))
+    env = LangSwitchEnv(camera_size=128, human_render=True)
+    bare, f_bare = _rollout(env, PolicyController(pol), spec, "bare", every)
+    core_ctl = CoReController(pol, load_bank(bank_path))
+    core_ctl.frames_dir = out
+    core, f_core = _rollout(env, core_ctl, spec, "core", every)
+    env.close()
+    for old in out.glob("*.mp4"):
+        old.unlink()
+    video = out / "side_by_side.mp4"
+    imageio.mimwrite(video, _side_by_side(f_bare, f_core), fps=20 // every * 2, codec="libx264", quality=7,
+                     macro_block_size=8)
+    plot = _score_plot(core_ctl.detector, spec, out)
+    (out / "bare.json").write_text(json.dumps(bare, indent=2, default=str))
+    (out / "core.json").write_text(json.dumps(core, indent=2, default=str))
+    strips = [f for r in core.get("recoveries", []) for f in r.get("frames", [])]
+    return _html(out, spec, bare, core, strips, plot)

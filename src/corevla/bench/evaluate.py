@@ -51,6 +51,7 @@ def evaluate(
     progress: bool = True,
     record_latents: int = 0,
     save_frames: bool = False,
+    only_methods: list[str] | None = None,
 ) -> list[dict]:
     """Run the manifest (given, or built from the cells) into ``out``; records in manifest order."""
     from corevla.bench.runner import RunError, make_pool, run_lock, run_manifest, say, validity_pass
@@ -90,7 +91,8 @@ def evaluate(
                 install_manifest(man, out)
                 return []
             summary = run_manifest(man, out, pool, quarantine=quarantine, progress=progress, bank=bank,
-                                   record_latents=record_latents, save_frames=save_frames)
+                                   record_latents=record_latents, save_frames=save_frames,
+                                   only_methods=only_methods)
             (out / "summary.md").write_text(summary_markdown(summary.records))
             if summary.errors:
                 raise RunError(

@@ -612,6 +612,7 @@ def run_manifest(
     bank: str | Path | None = None,
     record_latents: int = 0,
     save_frames: bool = False,
+    only_methods: list[str] | None = None,
 ) -> RunSummary:
     """Run every episode of ``manifest`` not yet in ``out/episodes.jsonl``.
 
@@ -619,7 +620,9 @@ def run_manifest(
     execute sample 0) and write their suffix latents to ``out/latents/`` (see
     :func:`save_latents`), for ``benchmarks/bench_detection.py``. ``save_frames``: the
     recovery methods keep each recovery's anchor, imagined and probe frames as PNG strips
-    in ``out/frames/<episode key>/`` (the record's ``frames_dir``).
+    in ``out/frames/<episode key>/`` (the record's ``frames_dir``). ``only_methods``: run
+    only the lines of these methods now (e.g. all bare rows first); a later run of the
+    same manifest and folder completes the others.
 
     ``bank``: the detection bank of the recovery methods (default: the manifest header's),
     checked against the ``bank_hash`` of their lines.
@@ -635,14 +638,19 @@ def run_manifest(
     install_manifest(manifest, out)
     store, done = open_store(out / "episodes.jsonl", manifest, quarantine)
     todo = [e for e in manifest.episodes if e.id not in done]
+    if only_methods:
+        unknown = sorted(set(only_methods) - set(manifest.header.get("methods", [])))
+        if unknown:
+            raise ManifestError(f"--only-method {unknown} not in the manifest's methods {manifest.header.get('methods')}")
+        todo = [e for e in todo if e.method in only_methods]
     bank = bank if bank is not None else manifest.header.get("bank")
     _check_bank(todo, bank)
-    resumed = len(manifest.episodes) - len(todo)
+    resumed = len(done)
     n_valid = sum(1 for r in done.values() if r["valid"])
     n_ok = sum(1 for r in done.values() if r["valid"] and r["success"])
     stats = dict(valid=n_valid, ok=n_ok, invalid=len(done) - n_valid)
     desc = f"eval {manifest.header.get('policy', '?')}/{','.join(manifest.header.get('methods', []))}"
-    bar = tqdm(total=len(manifest.episodes), initial=resumed, desc=desc, unit="ep", dynamic_ncols=True, disable=not progress)
+    bar = tqdm(total=resumed + len(todo), initial=resumed, desc=desc, unit="ep", dynamic_ncols=True, disable=not progress)
     errors: list[str] = []
 
     def postfix():

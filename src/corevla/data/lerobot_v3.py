@@ -18,54 +18,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from corevla.data.reader import LoadedDataset, iter_episodes, load_dataset
-from corevla.data.schema import (
-    CODEBASE_VERSION,
-    DATA_PATH,
-    DEFAULT_FEATURES,
-    EPISODES_PATH,
-    INFO_PATH,
-    STATS_PATH,
-    TASKS_PATH,
-    VIDEO_PATH,
-    XARM6_JOINTS,
-    DatasetFormatError,
-    image_feature,
-    langswitch_features,
-    normalize_features,
-    vector_feature,
-    video_feature,
-)
+from corevla.data.schema import INFO_PATH, DatasetFormatError
 from corevla.data.validate import validate
-from corevla.data.video import VideoEncoding
-from corevla.data.writer import DatasetWriter, StagedEpisode, consolidate, scan_staging
-
-__all__ = [
-    "CODEBASE_VERSION",
-    "DATA_PATH",
-    "DEFAULT_FEATURES",
-    "EPISODES_PATH",
-    "INFO_PATH",
-    "STATS_PATH",
-    "TASKS_PATH",
-    "VIDEO_PATH",
-    "XARM6_JOINTS",
-    "DatasetFormatError",
-    "DatasetWriter",
-    "LoadedDataset",
-    "StagedEpisode",
-    "VideoEncoding",
-    "consolidate",
-    "image_feature",
-    "iter_episodes",
-    "langswitch_features",
-    "load_dataset",
-    "normalize_features",
-    "scan_staging",
-    "validate",
-    "vector_feature",
-    "video_feature",
-]
+from corevla.data.writer import consolidate, scan_staging
 
 
 # --------------------------------------------------------------------------- command line

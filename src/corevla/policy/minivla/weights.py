@@ -28,6 +28,8 @@ WEIGHTS_FILE = "model.safetensors"
 TRAIN_STATE_FILE = "train_state.pt"
 # Where the bundled, trained weights ship inside the package.
 BUNDLED_WEIGHTS = Path(__file__).resolve().parent / "weights" / WEIGHTS_FILE
+# Its detection bank (`corevla calibrate --policy minivla`), shipped beside it.
+BUNDLED_BANK = BUNDLED_WEIGHTS.parent / "bank.npz"
 
 
 def _safetensors():
