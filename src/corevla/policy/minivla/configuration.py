@@ -94,6 +94,7 @@ class MiniVLAConfig:
         if unknown:
             raise ValueError(f"unknown MiniVLAConfig fields {sorted(unknown)}: checkpoint from a newer corevla?")
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        kw.setdefault("text_film", False)  # checkpoints from before FiLM have none
         return cls(**kw)
 
     def digest(self) -> str:
