@@ -385,3 +385,18 @@ def test_registry_loads_a_checkpoint_folder_or_file(trained, policy, frames):
     for spec in (str(out), str(out / WEIGHTS_FILE)):
         p = load_any(spec, seed=0)
         assert p.metadata.name == policy.metadata.name  # same weights, same identity (sha)
+
+
+def test_subgoal_deltas_look_ahead_within_each_episode():
+    from corevla.policy.minivla.data import load_training_frames
+
+    n = 10
+    state = np.arange(n, dtype=np.float32)[:, None].repeat(7, 1)
+    d = {"images": {k: np.zeros((n, 32, 32, 3), np.uint8) for k in ("base", "wrist")}, "state": state,
+         "action": state.copy(), "episode_index": np.array([0] * 6 + [1] * 4), "tasks": ["a", "b"]}
+    f = load_training_frames(d, ("base", "wrist"))
+    sg = f.subgoal_deltas((2, 5))
+    assert sg.shape == (n, 14)
+    assert sg[0, 0] == 2 and sg[0, 7] == 5  # frame 0: 2 and 5 frames ahead
+    assert sg[4, 0] == 1 and sg[4, 7] == 1  # clipped to episode 0's last frame (5)
+    assert sg[6, 0] == 2 and sg[6, 7] == 3 and sg[9, 0] == 0  # episode 1 never looks into episode 0

@@ -42,6 +42,11 @@ class MiniVLAConfig:
     # FiLM (RT-1): the pooled instruction scales and shifts every vision token's channels,
     # then a residual MLP, before the prefix transformer; language selects what to look at.
     text_film: bool = True
+    # Training-only auxiliary subgoal head: from the final state token, regress the
+    # (z-scored) change of the state this many frames ahead. It gives the prefix a dense,
+    # unimodal signal for *where* the instructed object is from the first frame on.
+    subgoal_horizons: tuple[int, ...] = (32, 64, 128)
+    subgoal_weight: float = 0.5
     # ---- trainable flow-matching action expert (runs K x euler_steps times per query)
     expert_width: int = 128  # D, also the suffix-latent dimension
     expert_layers: int = 4  # each attends jointly over [final prefix tokens; chunk tokens]
@@ -95,6 +100,7 @@ class MiniVLAConfig:
             raise ValueError(f"unknown MiniVLAConfig fields {sorted(unknown)}: checkpoint from a newer corevla?")
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
         kw.setdefault("text_film", False)  # checkpoints from before FiLM have none
+        kw.setdefault("subgoal_horizons", ())  # ... nor a subgoal head
         return cls(**kw)
 
     def digest(self) -> str:

@@ -72,6 +72,17 @@ class TrainingFrames:
             idx[a:b] = np.minimum(rows[:, None] + steps[None, :], b - 1)
         return idx
 
+    def subgoal_deltas(self, horizons: tuple[int, ...]) -> np.ndarray:
+        """[N, len(horizons) * S] state h frames ahead minus the state now (clipped to the
+        episode's last frame), for the auxiliary subgoal loss."""
+        out = np.zeros((self.num_frames, len(horizons) * self.state.shape[1]), dtype=np.float32)
+        s = self.state.shape[1]
+        for a, b in zip(self.episode_from, self.episode_to):
+            rows = np.arange(a, b)
+            for j, h in enumerate(horizons):
+                out[a:b, j * s:(j + 1) * s] = self.state[np.minimum(rows + h, b - 1)] - self.state[a:b]
+        return out
+
     def frame_tasks(self) -> tuple[list[str], np.ndarray]:
         """Unique instructions (sorted) and the task id [N] of every frame."""
         tasks = sorted(set(self.episode_task))

@@ -166,6 +166,8 @@ class MiniVLA(nn.Module):
         self.state_proj = nn.Linear(cfg.state_dim, wp)
         self.prefix_blocks = nn.ModuleList(PrefixBlock(cfg) for _ in range(cfg.prefix_layers))
         self.prefix_norm = nn.LayerNorm(wp)
+        if cfg.subgoal_horizons:  # training-only auxiliary head (see MiniVLAConfig)
+            self.subgoal_head = nn.Linear(wp, cfg.state_dim * len(cfg.subgoal_horizons))
         # action expert
         self.action_in_proj = nn.Linear(cfg.action_dim, we)
         self.action_time_mlp_in = nn.Linear(2 * we, we)
@@ -227,6 +229,10 @@ class MiniVLA(nn.Module):
         for blk in self.prefix_blocks:
             x = blk(x, bias)
         return self.prefix_norm(x), bias
+
+    def subgoal(self, prefix: torch.Tensor) -> torch.Tensor:
+        """Auxiliary prediction from the final state token: [B, n_horizons * state_dim]."""
+        return self.subgoal_head(prefix[:, -1])
 
     def prefix_cache(self, prefix: torch.Tensor, samples: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-expert-layer prefix keys/values [B*K,h,P,d], computed once per query."""

@@ -116,6 +116,7 @@ def train(
     stop_after: int | None = None,
     resume: bool = True,
     progress: bool = True,
+    init_from: str | os.PathLike | None = None,
 ) -> dict:
     """Train minivla on ``data`` into the checkpoint directory ``out``.
 
@@ -123,6 +124,8 @@ def train(
     data.py). steps: total optimiser steps (overrides config.steps). stop_after: stop this
     invocation once the global step reaches it (time-sliced training; rerun to continue).
     resume: continue from ``out`` if it holds a checkpoint (default), else start over.
+    init_from: a fresh run starts from this checkpoint's tensors where names and shapes
+    match (e.g. after adding a head); ignored when resuming.
     Returns a summary: step, steps, losses [(step, loss)], seconds, paths.
     """
     cfg = config or TrainConfig()
@@ -165,6 +168,10 @@ def train(
     state_n = norm.normalize_state(state_t)
     targets = norm.chunk_to_target(torch.from_numpy(frames.action)[torch.from_numpy(chunk_idx)], state_t)
     task_id_t = torch.from_numpy(task_id)
+    subgoal = None
+    if mcfg.subgoal_horizons:
+        sg = frames.subgoal_deltas(tuple(mcfg.subgoal_horizons))
+        subgoal = torch.from_numpy((sg - sg.mean(0)) / np.maximum(sg.std(0), 1e-3))
 
     # ---- model, optimiser, random stream
     model = MiniVLA(mcfg, vis_feats.shape[-1], seed=cfg.seed)
@@ -176,6 +183,13 @@ def train(
     )
     gen = torch.Generator().manual_seed(cfg.seed + 1)  # batches, flow noise and flow times
     step, losses, seconds = 0, [], 0.0
+    if resumed is None and init_from is not None:  # warm start: every tensor whose name and shape match
+        _, init_sd, _, _, _ = load_weights(init_from)
+        own = model.state_dict()
+        match = {k: v for k, v in init_sd.items() if k in own and own[k].shape == v.shape}
+        model.load_state_dict(match, strict=False)
+        if progress:
+            print(f"initialised {len(match)}/{len(own)} tensors from {init_from}")
     if resumed is not None:
         _, model_sd, _, _, _ = load_weights(weights_file)
         model.load_state_dict(model_sd, strict=True)
@@ -229,6 +243,8 @@ def train(
         tid = task_id_t[idx]
         prefix, bias = model.embed_prefix(vis, text_feats[tid], text_mask[tid], state_n[idx])
         loss = model.flow_matching_loss(prefix, bias, targets[idx], noise, tau)
+        if subgoal is not None:
+            loss = loss + mcfg.subgoal_weight * torch.nn.functional.mse_loss(model.subgoal(prefix), subgoal[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip, foreach=False)
@@ -278,6 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--executed-steps", type=int, default=m.executed_steps, help="N, executed per query")
     ap.add_argument("--euler-steps", type=int, default=m.euler_steps)
     ap.add_argument("--vision-grid", type=int, default=m.vision_grid, help="vision tokens per camera: grid x grid")
+    ap.add_argument("--init-from", default=None,
+                    help="start a fresh run from this checkpoint's matching tensors (warm start)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -294,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         res = train(args.data, args.out, config=cfg, stop_after=args.stop_after, resume=not args.no_resume,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, init_from=args.init_from)
     except (ValueError, FileNotFoundError) as e:
         print(f"corevla train: error: {e}", file=sys.stderr)
         return 2
