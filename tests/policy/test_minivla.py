@@ -321,7 +321,7 @@ def test_train_command_on_a_lerobot_v3_dataset(frames, tmp_path):
     cfg = MiniVLAConfig()
     f_disk = vision_feature_cache(loaded, cfg, tmp_path / "c1", batch=5, progress=False)
     f_mem = vision_feature_cache(mem, cfg, tmp_path / "c2", batch=7, progress=False)
-    assert f_disk.shape == (12, 2, cfg.vision_grid**2, 40 + 112)  # blocks 4 and 10
+    assert f_disk.shape == (12, 2, cfg.vision_grid**2, 40 + 112)  # blocks 4 and 10 (colour cells cached apart)
     np.testing.assert_allclose(np.asarray(f_disk, np.float32), np.asarray(f_mem, np.float32), rtol=2e-3, atol=2e-2)
     assert np.abs(np.asarray(f_disk[0], np.float32) - np.asarray(f_disk[6], np.float32)).max() > 0.1
     out = tmp_path / "ckpt"
@@ -400,3 +400,34 @@ def test_subgoal_deltas_look_ahead_within_each_episode():
     assert sg[0, 0] == 2 and sg[0, 7] == 5  # frame 0: 2 and 5 frames ahead
     assert sg[4, 0] == 1 and sg[4, 7] == 1  # clipped to episode 0's last frame (5)
     assert sg[6, 0] == 2 and sg[6, 7] == 3 and sg[9, 0] == 0  # episode 1 never looks into episode 0
+
+
+def test_cached_training_tokens_equal_the_inference_tokens(tmp_path):
+    """Training reads EfficientNet features and colour cells from two caches; inference
+    computes both live. They must be the same tokens (up to the float16 feature cache)."""
+    import torch
+
+    from corevla.policy.minivla.configuration import MiniVLAConfig
+    from corevla.policy.minivla.data import load_training_frames
+    from corevla.policy.minivla.encoders import colour_channels
+    from corevla.policy.minivla.policy import encoders_for
+    from corevla.policy.minivla.train import colour_cache, vision_feature_cache
+
+    rng = np.random.default_rng(3)
+    n = 4
+    imgs = {k: rng.integers(0, 256, (n, 128, 128, 3), dtype=np.uint8) for k in ("base", "wrist")}
+    d = {"images": imgs, "state": np.zeros((n, 7), np.float32), "action": np.zeros((n, 7), np.float32),
+         "episode_index": np.zeros(n, int), "tasks": ["t"]}
+    cfg = MiniVLAConfig()
+    f = load_training_frames(d, ("base", "wrist"))
+    feats = vision_feature_cache(f, cfg, tmp_path, batch=3, progress=False)
+    cells = colour_cache(f, cfg, tmp_path, batch=3, progress=False)
+    assert cells.dtype == np.uint8 and cells.shape == (n, 2, 64, 3 * cfg.colour_cells**2)
+    train_tokens = torch.cat([torch.from_numpy(np.asarray(feats, np.float32)),
+                              colour_channels(torch.from_numpy(np.asarray(cells)))], -1)
+    vis, _ = encoders_for(cfg)
+    live = torch.stack([vis(torch.from_numpy(np.stack([imgs["base"][i], imgs["wrist"][i]]))) for i in range(n)])
+    assert live.shape == train_tokens.shape
+    c = vis.feature_dim
+    assert torch.equal(live[..., c:], train_tokens[..., c:])  # colour cells: exact
+    assert torch.allclose(live[..., :c], train_tokens[..., :c], atol=2e-2, rtol=2e-3)  # float16 cache

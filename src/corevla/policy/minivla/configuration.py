@@ -33,6 +33,10 @@ class MiniVLAConfig:
     # block 10 (112 ch, stride 16, natively 8x8 at 128 px) their shape and context.
     vision_blocks: tuple[int, ...] = (4, 10)
     vision_grid: int = 8  # every used feature map is resized to grid x grid tokens
+    # Raw colour channels per vision token: the token's image patch average-pooled to
+    # colour_cells x colour_cells RGB cells (4 px at 128 px, grid 8), 0 = off. ImageNet
+    # features keep little of a 5-pixel cube's hue; these keep it exactly.
+    colour_cells: int = 4
     # ---- frozen text encoder: all-MiniLM-L6-v2 token states (384-d)
     text_max_tokens: int = 32  # incl. [CLS]/[SEP]; longer instructions are rejected
 
@@ -101,6 +105,7 @@ class MiniVLAConfig:
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
         kw.setdefault("text_film", False)  # checkpoints from before FiLM have none
         kw.setdefault("subgoal_horizons", ())  # ... nor a subgoal head
+        kw.setdefault("colour_cells", 0)  # ... nor raw colour channels
         return cls(**kw)
 
     def digest(self) -> str:

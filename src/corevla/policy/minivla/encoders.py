@@ -54,7 +54,10 @@ class FrozenVisionEncoder(nn.Module):
         self.blocks = nn.ModuleList(net._blocks[: self.last_block + 1])
         self.grid = cfg.vision_grid
         self.image_size = (h, w)
-        self.out_dim = sum(_BLOCK_CHANNELS[i] for i in self.used)
+        self.feature_dim = sum(_BLOCK_CHANNELS[i] for i in self.used)
+        self.colour_cells = int(cfg.colour_cells)
+        self.colour_dim = 3 * self.colour_cells**2
+        self.out_dim = self.feature_dim + self.colour_dim
         self.eval()
         for p in self.parameters():
             p.requires_grad_(False)
@@ -62,13 +65,35 @@ class FrozenVisionEncoder(nn.Module):
     def train(self, mode: bool = True):  # frozen: BatchNorm statistics never update
         return super().train(False)
 
-    @torch.no_grad()
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """images: [B, H, W, 3] uint8 -> tokens [B, grid*grid, out_dim] float32."""
+    def _check(self, images: torch.Tensor) -> None:
         if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"expected uint8 images [B, H, W, 3], got {images.dtype} {tuple(images.shape)}")
         if tuple(images.shape[1:3]) != self.image_size:
             raise ValueError(f"expected {self.image_size} images, got {tuple(images.shape[1:3])}")
+
+    @torch.no_grad()
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images: [B, H, W, 3] uint8 -> tokens [B, grid*grid, out_dim] float32: the
+        EfficientNet channels, then (colour_cells > 0) the raw colour channels."""
+        feat = self.features(images)
+        if not self.colour_cells:
+            return feat
+        return torch.cat([feat, colour_channels(self.colour_cells_u8(images))], dim=-1)
+
+    @torch.no_grad()
+    def colour_cells_u8(self, images: torch.Tensor) -> torch.Tensor:
+        """[B, H, W, 3] uint8 -> [B, grid*grid, 3*r*r] uint8: each token's patch averaged
+        over r x r cells, rounded (what the training cache stores)."""
+        self._check(images)
+        g, r = self.grid, self.colour_cells
+        x = F.adaptive_avg_pool2d(images.permute(0, 3, 1, 2).float(), g * r)  # [B, 3, g*r, g*r]
+        x = x.view(-1, 3, g, r, g, r).permute(0, 2, 4, 3, 5, 1)  # [B, g, g, r, r, 3]
+        return torch.round(x.reshape(x.shape[0], g * g, r * r * 3)).to(torch.uint8)
+
+    @torch.no_grad()
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        """The EfficientNet part: [B, H, W, 3] uint8 -> [B, grid*grid, feature_dim]."""
+        self._check(images)
         x = (images.permute(0, 3, 1, 2).float() - _PIXEL_MEAN) / _PIXEL_STD
         x = self.stem(x)
         maps = []
@@ -78,6 +103,11 @@ class FrozenVisionEncoder(nn.Module):
                 maps.append(_to_grid(x, self.grid))
         feat = torch.cat(maps, dim=1)  # [B, C, g, g]
         return feat.flatten(2).transpose(1, 2).contiguous()
+
+
+def colour_channels(cells_u8: torch.Tensor) -> torch.Tensor:
+    """uint8 colour cells -> float channels at about unit scale: (c / 255 - 0.5) * 4."""
+    return (cells_u8.float() / 255.0 - 0.5) * 4.0
 
 
 def _to_grid(x: torch.Tensor, g: int) -> torch.Tensor:

@@ -24,9 +24,10 @@ from corevla.types import Observation, PolicyOutput
 
 
 @functools.lru_cache(maxsize=4)
-def vision_encoder(image_size: tuple[int, int], blocks: tuple[int, ...], grid: int) -> FrozenVisionEncoder:
+def vision_encoder(image_size: tuple[int, int], blocks: tuple[int, ...], grid: int, colour_cells: int = 0
+                   ) -> FrozenVisionEncoder:
     """Frozen vision encoder, shared by every policy of the process (it has no state)."""
-    cfg = MiniVLAConfig(image_size=image_size, vision_blocks=blocks, vision_grid=grid)
+    cfg = MiniVLAConfig(image_size=image_size, vision_blocks=blocks, vision_grid=grid, colour_cells=colour_cells)
     return FrozenVisionEncoder(cfg)
 
 
@@ -38,7 +39,7 @@ def text_encoder(max_tokens: int) -> FrozenTextEncoder:
 
 def encoders_for(cfg: MiniVLAConfig) -> tuple[FrozenVisionEncoder, FrozenTextEncoder]:
     return (
-        vision_encoder(tuple(cfg.image_size), tuple(cfg.vision_blocks), cfg.vision_grid),
+        vision_encoder(tuple(cfg.image_size), tuple(cfg.vision_blocks), cfg.vision_grid, cfg.colour_cells),
         text_encoder(cfg.text_max_tokens),
     )
 

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from corevla.policy.minivla.configuration import MiniVLAConfig, TrainConfig
 from corevla.policy.minivla.data import TrainingFrames, load_training_frames
+from corevla.policy.minivla.encoders import colour_channels
 from corevla.policy.minivla.modeling import MiniVLA, sample_flow_time
 from corevla.policy.minivla.normalization import Normalizer
 from corevla.policy.minivla.policy import encoders_for
@@ -76,14 +77,49 @@ def vision_feature_cache(
     cache_dir.mkdir(parents=True, exist_ok=True)
     n, n_cam, g = frames.num_frames, len(cfg.image_keys), cfg.vision_grid**2
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(n, n_cam, g, vis.out_dim))
+    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(n, n_cam, g, vis.feature_dim))
     bar = tqdm(total=n, desc="frozen vision features", unit="frame", disable=not progress)
     with torch.inference_mode():
         for a, b, imgs in frames.iter_images(tuple(cfg.image_keys), batch):
             stacked = np.concatenate([imgs[k] for k in cfg.image_keys])  # [n_cam*(b-a), H, W, 3]
-            feat = vis(torch.from_numpy(np.ascontiguousarray(stacked)))  # [n_cam*(b-a), G, C]
+            feat = vis.features(torch.from_numpy(np.ascontiguousarray(stacked)))  # [n_cam*(b-a), G, C]
             out[a:b] = feat.view(n_cam, b - a, g, -1).transpose(0, 1).numpy().astype(np.float16)
             bar.update(b - a)
+    bar.close()
+    out.flush()
+    del out
+    os.replace(tmp, path)
+    return np.load(path, mmap_mode="r")
+
+
+def colour_cache(
+    frames: TrainingFrames, cfg: MiniVLAConfig, cache_dir: Path, batch: int, progress: bool = True,
+    fingerprint: str | None = None,
+) -> np.ndarray | None:
+    """Raw colour cells of every frame, [N, n_cam, G, 3 r^2] uint8, cached beside the
+    vision features (None when ``colour_cells`` = 0)."""
+    if not cfg.colour_cells:
+        return None
+    vis, _ = encoders_for(cfg)
+    key = hashlib.blake2b(
+        json.dumps([fingerprint or frames.fingerprint(), list(cfg.image_keys), list(cfg.image_size),
+                    cfg.vision_grid, cfg.colour_cells]).encode(), digest_size=10,
+    ).hexdigest()
+    path = cache_dir / f"colour-{key}.npy"
+    if path.exists():
+        arr = np.load(path, mmap_mode="r")
+        if arr.shape[0] == frames.num_frames:
+            return arr
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    n, n_cam, g = frames.num_frames, len(cfg.image_keys), cfg.vision_grid**2
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(n, n_cam, g, vis.colour_dim))
+    bar = tqdm(total=n, desc="colour cells", unit="frame", disable=not progress)
+    for a, b, imgs in frames.iter_images(tuple(cfg.image_keys), batch):
+        stacked = np.concatenate([imgs[k] for k in cfg.image_keys])
+        cells = vis.colour_cells_u8(torch.from_numpy(np.ascontiguousarray(stacked)))
+        out[a:b] = cells.view(n_cam, b - a, g, -1).transpose(0, 1).numpy()
+        bar.update(b - a)
     bar.close()
     out.flush()
     del out
@@ -161,6 +197,8 @@ def train(
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
     norm = Normalizer.fit(frames.state, frames.action, chunk_idx, mcfg.relative_dims)
     vis_feats = vision_feature_cache(frames, mcfg, out / "cache", cfg.feature_batch, progress, fingerprint)
+    col_cells = colour_cache(frames, mcfg, out / "cache", 256, progress, fingerprint)
+    vision_dim = vis_feats.shape[-1] + (0 if col_cells is None else col_cells.shape[-1])
     _, text_enc = encoders_for(mcfg)
     tasks, task_id = frames.frame_tasks()
     text_feats, text_mask = text_enc.batch(tasks)
@@ -174,7 +212,7 @@ def train(
         subgoal = torch.from_numpy((sg - sg.mean(0)) / np.maximum(sg.std(0), 1e-3))
 
     # ---- model, optimiser, random stream
-    model = MiniVLA(mcfg, vis_feats.shape[-1], seed=cfg.seed)
+    model = MiniVLA(mcfg, vision_dim, seed=cfg.seed)
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and not n.endswith("_pos")]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and not n.endswith("_pos"))]
     opt = torch.optim.AdamW(
@@ -240,6 +278,8 @@ def train(
         noise = torch.randn(cfg.batch_size, mcfg.chunk_length, mcfg.action_dim, generator=gen)
         tau = sample_flow_time(cfg.batch_size, mcfg.time_beta_alpha, gen)
         vis = torch.from_numpy(np.asarray(vis_feats[idx.numpy()], dtype=np.float32))
+        if col_cells is not None:
+            vis = torch.cat([vis, colour_channels(torch.from_numpy(np.asarray(col_cells[idx.numpy()])))], dim=-1)
         tid = task_id_t[idx]
         prefix, bias = model.embed_prefix(vis, text_feats[tid], text_mask[tid], state_n[idx])
         loss = model.flow_matching_loss(prefix, bias, targets[idx], noise, tau)
