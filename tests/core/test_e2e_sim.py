@@ -6,7 +6,13 @@ instruction switch; wrapped by CoRe, the same policy with the same seeds recover
 
 import pytest
 
-pytestmark = pytest.mark.sim
+from corevla.policy.minivla.weights import BUNDLED_BANK, BUNDLED_WEIGHTS
+
+pytestmark = [
+    pytest.mark.sim,
+    pytest.mark.skipif(not (BUNDLED_WEIGHTS.is_file() and BUNDLED_BANK.is_file()),
+                       reason="not a pass: the bundled minivla weights and bank are not shipped yet (issue 3)"),
+]
 
 
 def test_bare_fails_and_core_recovers_on_the_demo_episode():
@@ -17,7 +23,6 @@ def test_bare_fails_and_core_recovers_on_the_demo_episode():
     from corevla.detect import load_bank
     from corevla.envs.langswitch.env import LangSwitchEnv
     from corevla.envs.langswitch.pairs import load_min_completion, make_spec
-    from corevla.policy.minivla.weights import BUNDLED_BANK
     from corevla.policy.registry import load_policy
 
     pol = load_policy("minivla")
