@@ -105,6 +105,34 @@ table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:3px 8px}}
     return path
 
 
+def expert_demo(out: Path, pair: str, timing: str, seed: int, every: int = 3) -> Path:
+    """The scripted expert through the same switch episode (it re-plans at the switch):
+    what ``make demo`` shows while the bundled policy and its bank are not shipped."""
+    import imageio.v2 as imageio
+
+    from corevla.bench.controllers import ExpertController
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.pairs import load_min_completion, make_spec
+
+    out.mkdir(parents=True, exist_ok=True)
+    spec = make_spec(seed, pair, timing, load_min_completion("expert"))
+    env = LangSwitchEnv(camera_size=128, human_render=True)
+    rec, frames = _rollout(env, ExpertController(), spec, "expert", every)
+    env.close()
+    video = out / "side_by_side.mp4"
+    imageio.mimwrite(video, frames, fps=20 // every * 2, codec="libx264", quality=7, macro_block_size=8)
+    (out / "expert.json").write_text(json.dumps(rec, indent=2, default=str))
+    page = (f'<!doctype html><html><head><meta charset="utf-8"><title>corevla demo</title></head><body>'
+            f"<h1>LangSwitch {html.escape(pair)} ({html.escape(timing)}), seed {seed}: scripted expert</h1>"
+            f"<p>{html.escape(spec.old.text)} &rarr; {html.escape(spec.new.text)} at step {spec.switch_tick}; "
+            f"success: {rec['success']} in {rec['steps']} steps.</p>"
+            f"<p>The bundled policy's weights and detection bank are not shipped yet (issue 3), so this demo shows "
+            f"the scripted expert; with them it runs the policy bare and with CoRe side by side.</p>"
+            f'<video src="side_by_side.mp4" controls loop muted autoplay style="max-width:100%"></video></body></html>')
+    (out / "index.html").write_text(page)
+    return out / "index.html"
+
+
 def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: int = DEMO_SEED,
              policy: str = "minivla", bank: str | Path | None = None, every: int = 3) -> Path:
     import imageio.v2 as imageio
@@ -117,6 +145,11 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
     from corevla.policy.minivla.weights import BUNDLED_BANK
     from corevla.policy.registry import load_policy
 
+    from corevla.policy.minivla.weights import BUNDLED_WEIGHTS
+
+    if policy == "minivla" and bank is None and not (BUNDLED_WEIGHTS.is_file() and BUNDLED_BANK.is_file()):
+        print(f"note: no bundled minivla weights/bank in {BUNDLED_WEIGHTS.parent} yet: showing the scripted expert")
+        return expert_demo(out, pair, timing, seed, every)
     out.mkdir(parents=True, exist_ok=True)
     pol = load_policy(policy)
     bank_path = Path(bank) if bank is not None else BUNDLED_BANK
