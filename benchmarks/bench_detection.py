@@ -85,7 +85,10 @@ def main(argv=None) -> int:
     eps, recs = load_episodes([Path(d) for d in a.runs])
     if not eps:
         raise SystemExit(f"no episodes with latents in {a.runs}: run `corevla eval --record-latents 8` first")
-    metrics, traces = compare_thresholds(bank, eps)
+    kinds = ("quantile", "conformal") if bank.conformal.available else ("quantile",)
+    if not bank.conformal.available:
+        print(f"note: the bank has no conformal band ({bank.conformal.reason}); comparing the quantile only")
+    metrics, traces = compare_thresholds(bank, eps, kinds=kinds)
     cells = {k: per_cell(traces[k], recs) for k in traces}
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -104,7 +107,9 @@ def main(argv=None) -> int:
         if len(picked) >= a.plot_episodes:
             break
     if picked:
-        shown = [traces["quantile"][i] for i in picked] + [traces["conformal"][picked[0]]]  # one with the band
+        shown = [traces["quantile"][i] for i in picked]
+        if "conformal" in traces:
+            shown.append(traces["conformal"][picked[0]])  # one with the band
         plot_scores(shown, out / "scores.png", title=f"suffix OOD score of {bank.policy_name} on switch episodes")
     print(format_comparison(metrics))
     print(f"\nunswitched episodes: {n_un}; switched: {len(eps) - n_un}")

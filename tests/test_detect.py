@@ -444,3 +444,56 @@ def test_plot_writes_png(world, tmp_path):
 
     img = matplotlib.image.imread(path)
     assert img.shape[0] > 300 and img.shape[1] > 600
+
+
+def test_detection_benchmark_script_on_recorded_latents(tmp_path):
+    """benchmarks/bench_detection.py on an eval folder in the --record-latents layout:
+    unswitched episodes drawn like the bank's never trigger; switched episodes whose
+    latents leave the distribution at the switch trigger with a small delay."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from corevla.config import CoReConfig
+    from corevla.detect import fit_bank
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_detection.py"
+    spec = importlib.util.spec_from_file_location("bench_detection", path)
+    bd = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bd)
+
+    rng = np.random.default_rng(0)
+    d, k = 16, 8
+    bank_eps = {t: [rng.normal(0, 1, (30, d)) for _ in range(40)] for t in ("pick", "push")}
+    bank = fit_bank(bank_eps, "toy@0", d, k, CoReConfig(), seeds_by_task={t: list(range(40)) for t in bank_eps},
+                    progress=False)
+    bank.save(tmp_path / "bank.npz")
+    run = tmp_path / "run"
+    (run / "latents").mkdir(parents=True)
+    recs = []
+    for i in range(6):
+        switched = i >= 3
+        lat = rng.normal(0, 1, (30, k, d)).astype(np.float32) / np.sqrt(k)  # K-mean has unit variance
+        sq = 10 if switched else -1
+        if switched:
+            lat[sq:] += 3.0  # out of distribution after the switch
+        tasks = ["pick"] * 30 if not switched else ["pick"] * sq + ["push"] * (30 - sq)
+        name = f"ep{i}.npz"
+        np.savez(run / "latents" / name, latents=lat, tasks=np.array(tasks), switch_query=np.int64(sq),
+                 episode_id=np.array(f"ep{i}"))
+        recs.append(dict(valid=True, latents_file=name, switch_tick=80 if switched else None,
+                         task="pick-push" if switched else "pick", timing="mid" if switched else None,
+                         seed=i, family="re-skilling" if switched else "no-switch"))
+    (run / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert bd.main(["--bank", str(tmp_path / "bank.npz"), "--runs", str(run), "--out", str(tmp_path / "out")]) == 0
+    res = json.loads((tmp_path / "out" / "detection.json").read_text())
+    q = res["overall"]["quantile"]
+    assert q["n_unswitched"] == 3 and q["n_switched"] == 3
+    assert q["false_trigger_episodes"] == 0 and q["trigger_rate_after_switch"] == 1.0
+    assert q["delay_median"] == 2.0  # n_consec = 3 queries above tau: fires on the third
+    assert q["auroc_score"] > 0.99
+    assert res["overall"]["conformal"]["false_trigger_episodes"] == 0  # both thresholds compared
+    assert (tmp_path / "out" / "scores.png").stat().st_size > 10_000
+    assert "pick-push | mid | 3 |" in (tmp_path / "out" / "detection.md").read_text()
