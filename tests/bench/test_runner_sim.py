@@ -79,3 +79,15 @@ def test_only_method_runs_a_subset_of_a_shared_manifest(tmp_path):
             run_manifest(man, tmp_path, pool, progress=False, only_methods=["core"])
     finally:
         pool.close()
+
+
+def test_calibrate_in_parallel_reports_too_few_successes(tmp_path):
+    """The calibration pool runs real rollouts in worker processes; a policy with fewer
+    successes than a fit/calibration split needs (random weights: none, or a lucky one)
+    gets a clear error, not a bank."""
+    from corevla.bench.calibrate import calibrate
+
+    with pytest.raises((RuntimeError, ValueError), match="succeeded in no calibration rollout|Collect more successes"):
+        calibrate("minivla-untrained", tmp_path / "bank.npz", episodes_per_task=1, skills=["pull"],
+                  seed_range=(0, 2), workers=2)
+    assert not (tmp_path / "bank.npz").exists()
