@@ -107,6 +107,7 @@ class CoReController:
         self.seed = seed
         self.prompt = instruction.text
         self.switched_from: str | None = None  # l of the episode's switch; later recoveries chain on it
+        self.switch_query: int | None = None  # detector query index of the first query under l'
         self.gen = torch.Generator().manual_seed(POLICY_SEED_OFFSET + seed)
         self.trace, self.queue, self.recovery = Trace(), [], None
         self.detector.reset()
@@ -126,6 +127,7 @@ class CoReController:
     def switch(self, instruction) -> None:
         """An online instruction switch: l' is queried from now on, l is kept for the anchor."""
         self.switched_from, self.prompt = self.prompt, instruction.text
+        self.switch_query = self.detector.t
 
     @property
     def in_recovery(self) -> bool:

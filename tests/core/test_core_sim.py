@@ -44,6 +44,7 @@ def test_core_loop_recovers_and_records_every_stage(tmp_path):
     assert rec["valid"]
     assert rec["n_recoveries"] >= 1 and rec["false_triggers"] >= 1  # before the switch: counted, no recovery
     first = rec["recoveries"][0]
+    assert core.switch_query == -(-spec.switch_tick // pol.metadata.executed_steps)  # first query under l'
     assert first["trigger_step"] > spec.switch_tick
     assert first["anchor_kind"] in ("onset", "start", "fallback")
     assert first["rollout_stop"] in ("contact", "cap", "wall") or first["rollout_stop"].startswith("synthesis failed")

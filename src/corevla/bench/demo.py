@@ -59,25 +59,31 @@ def _side_by_side(a: list[np.ndarray], b: list[np.ndarray]) -> list[np.ndarray]:
     return [np.concatenate([x, sep, y], 1) for x, y in zip(a, b)]
 
 
-def _score_plot(detector, spec, out: Path) -> Path | None:
+def _write_video(path: Path, frames: list[np.ndarray], every: int) -> None:
+    import imageio.v2 as imageio
+
+    imageio.mimwrite(path, frames, fps=20 // every * 2, codec="libx264", quality=7, macro_block_size=8)
+
+
+def _score_plot(core, spec, out: Path) -> Path | None:
     from corevla.detect.evaluate import EpisodeTrace, plot_scores
 
+    detector = core.detector
     hist = detector.history
     if not hist:
         return None
-    switch_q = next((r.query_index for r in hist if r.task == spec.new.skill), None) if spec.new else None
     tr = EpisodeTrace(
         name=f"{spec.task} {spec.timing} seed {spec.seed} (CoRe)", kind=detector.kind,
         scores=np.array([r.score for r in hist]), thresholds=np.array([r.threshold for r in hist]),
-        tasks=tuple(r.task for r in hist), switch_query=switch_q,
+        tasks=tuple(r.task for r in hist), switch_query=core.switch_query,
         events=tuple(r.event for r in hist if r.event is not None),
     )
     return plot_scores([tr], out / "scores.png")
 
 
 def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path | None) -> Path:
-    def row(k, f=lambda v: v):
-        return f"<tr><td>{k}</td><td>{html.escape(str(f(bare.get(k))))}</td><td>{html.escape(str(f(core.get(k))))}</td></tr>"
+    def row(k):
+        return f"<tr><td>{k}</td><td>{html.escape(str(bare.get(k)))}</td><td>{html.escape(str(core.get(k)))}</td></tr>"
 
     recs = "".join(
         f"<li>trigger at step {r['trigger_step']} (s_t={r['trigger_score']:.1f}); anchor step {r['anchor_step']} "
@@ -108,8 +114,6 @@ table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:3px 8px}}
 def expert_demo(out: Path, pair: str, timing: str, seed: int, every: int = 3) -> Path:
     """The scripted expert through the same switch episode (it re-plans at the switch):
     what ``make demo`` shows while the bundled policy and its bank are not shipped."""
-    import imageio.v2 as imageio
-
     from corevla.bench.controllers import ExpertController
     from corevla.envs.langswitch.env import LangSwitchEnv
     from corevla.envs.langswitch.pairs import load_min_completion, make_spec
@@ -119,8 +123,7 @@ def expert_demo(out: Path, pair: str, timing: str, seed: int, every: int = 3) ->
     env = LangSwitchEnv(camera_size=128, human_render=True)
     rec, frames = _rollout(env, ExpertController(), spec, "expert", every)
     env.close()
-    video = out / "side_by_side.mp4"
-    imageio.mimwrite(video, frames, fps=20 // every * 2, codec="libx264", quality=7, macro_block_size=8)
+    _write_video(out / "side_by_side.mp4", frames, every)
     (out / "expert.json").write_text(json.dumps(rec, indent=2, default=str))
     page = (f'<!doctype html><html><head><meta charset="utf-8"><title>corevla demo</title></head><body>'
             f"<h1>LangSwitch {html.escape(pair)} ({html.escape(timing)}), seed {seed}: scripted expert</h1>"
@@ -135,17 +138,13 @@ def expert_demo(out: Path, pair: str, timing: str, seed: int, every: int = 3) ->
 
 def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: int = DEMO_SEED,
              policy: str = "minivla", bank: str | Path | None = None, every: int = 3) -> Path:
-    import imageio.v2 as imageio
-
     from corevla.bench.controllers import PolicyController
     from corevla.core import CoReController
     from corevla.detect import load_bank
-    from corevla.envs.langswitch.pairs import load_min_completion, make_spec
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.policy.minivla.weights import BUNDLED_BANK
+    from corevla.envs.langswitch.pairs import load_min_completion, make_spec
+    from corevla.policy.minivla.weights import BUNDLED_BANK, BUNDLED_WEIGHTS
     from corevla.policy.registry import load_policy
-
-    from corevla.policy.minivla.weights import BUNDLED_WEIGHTS
 
     if policy == "minivla" and bank is None and not (BUNDLED_WEIGHTS.is_file() and BUNDLED_BANK.is_file()):
         print(f"note: no bundled minivla weights/bank in {BUNDLED_WEIGHTS.parent} yet: showing the scripted expert")
@@ -164,10 +163,8 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
     env.close()
     for old in out.glob("*.mp4"):
         old.unlink()
-    video = out / "side_by_side.mp4"
-    imageio.mimwrite(video, _side_by_side(f_bare, f_core), fps=20 // every * 2, codec="libx264", quality=7,
-                     macro_block_size=8)
-    plot = _score_plot(core_ctl.detector, spec, out)
+    _write_video(out / "side_by_side.mp4", _side_by_side(f_bare, f_core), every)
+    plot = _score_plot(core_ctl, spec, out)
     (out / "bare.json").write_text(json.dumps(bare, indent=2, default=str))
     (out / "core.json").write_text(json.dumps(core, indent=2, default=str))
     strips = [f for r in core.get("recoveries", []) for f in r.get("frames", [])]

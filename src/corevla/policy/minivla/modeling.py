@@ -4,8 +4,9 @@ Prefix (runs once per query). Frozen EfficientNet-Lite0 grid tokens of every cam
 frozen all-MiniLM-L6-v2 instruction tokens and the normalised 7-D state are projected to
 ``prefix_width``; the vision tokens are FiLM-modulated by the pooled instruction (RT-1's
 language-conditioned vision, so the colour words select which cube's tokens stand out);
-all get learned position embeddings and are fused by a small bidirectional transformer. Each action-expert layer projects the final prefix tokens to its own keys
-and values once per query (pi0's prefix KV cache); the K samples and all Euler steps of a
+all get learned position embeddings and are fused by a small bidirectional transformer.
+Each action-expert layer projects the final prefix tokens to its own keys and values
+once per query (pi0's prefix KV cache); the K samples and all Euler steps of a
 query share them.
 
 Action expert (the suffix). A noisy normalised chunk ``x_tau`` [H, A] and the flow time

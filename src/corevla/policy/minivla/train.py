@@ -55,41 +55,50 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (cfg.min_lr_frac + (1 - cfg.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * frac)))
 
 
-def vision_feature_cache(
-    frames: TrainingFrames, cfg: MiniVLAConfig, cache_dir: Path, batch: int, progress: bool = True,
-    fingerprint: str | None = None,
+def _per_frame_cache(
+    frames: TrainingFrames, cfg: MiniVLAConfig, path: Path, batch: int, progress: bool, desc: str,
+    dtype, dim: int, encode,
 ) -> np.ndarray:
-    """Frozen vision tokens of every frame, [N, n_cam, G, C] float16, cached on disk.
-
-    The cache file name hashes the frames and the encoder settings; an interrupted
-    computation leaves only a temporary file and starts over."""
-    vis, _ = encoders_for(cfg)
-    key = hashlib.blake2b(
-        json.dumps([fingerprint or frames.fingerprint(), list(cfg.image_keys), list(cfg.image_size),
-                    list(cfg.vision_blocks), cfg.vision_grid]).encode(),
-        digest_size=10,
-    ).hexdigest()
-    path = cache_dir / f"vision-{key}.npy"
+    """Memory-mapped [N, n_cam, G, dim] array of ``encode(images [n_cam*b, H, W, 3] uint8)
+    -> [n_cam*b, G, dim]`` over every frame, cached at ``path``. An interrupted computation
+    leaves only a temporary file and starts over."""
     if path.exists():
         arr = np.load(path, mmap_mode="r")
         if arr.shape[0] == frames.num_frames:
             return arr
-    cache_dir.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     n, n_cam, g = frames.num_frames, len(cfg.image_keys), cfg.vision_grid**2
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(n, n_cam, g, vis.feature_dim))
-    bar = tqdm(total=n, desc="frozen vision features", unit="frame", disable=not progress)
+    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=(n, n_cam, g, dim))
+    bar = tqdm(total=n, desc=desc, unit="frame", disable=not progress)
     with torch.inference_mode():
         for a, b, imgs in frames.iter_images(tuple(cfg.image_keys), batch):
             stacked = np.concatenate([imgs[k] for k in cfg.image_keys])  # [n_cam*(b-a), H, W, 3]
-            feat = vis.features(torch.from_numpy(np.ascontiguousarray(stacked)))  # [n_cam*(b-a), G, C]
-            out[a:b] = feat.view(n_cam, b - a, g, -1).transpose(0, 1).numpy().astype(np.float16)
+            tokens = encode(torch.from_numpy(np.ascontiguousarray(stacked)))  # [n_cam*(b-a), G, dim]
+            out[a:b] = tokens.view(n_cam, b - a, g, -1).transpose(0, 1).numpy().astype(dtype)
             bar.update(b - a)
     bar.close()
     out.flush()
     del out
     os.replace(tmp, path)
     return np.load(path, mmap_mode="r")
+
+
+def _cache_key(parts: list) -> str:
+    return hashlib.blake2b(json.dumps(parts).encode(), digest_size=10).hexdigest()
+
+
+def vision_feature_cache(
+    frames: TrainingFrames, cfg: MiniVLAConfig, cache_dir: Path, batch: int, progress: bool = True,
+    fingerprint: str | None = None,
+) -> np.ndarray:
+    """Frozen EfficientNet tokens of every frame, [N, n_cam, G, C] float16, cached on disk
+    under a name hashing the frames and the encoder settings."""
+    vis, _ = encoders_for(cfg)
+    key = _cache_key([fingerprint or frames.fingerprint(), list(cfg.image_keys), list(cfg.image_size),
+                      list(cfg.vision_blocks), cfg.vision_grid])
+    return _per_frame_cache(frames, cfg, cache_dir / f"vision-{key}.npy", batch, progress,
+                            "frozen vision features", np.float16, vis.feature_dim, vis.features)
 
 
 def colour_cache(
@@ -101,30 +110,10 @@ def colour_cache(
     if not cfg.colour_cells:
         return None
     vis, _ = encoders_for(cfg)
-    key = hashlib.blake2b(
-        json.dumps([fingerprint or frames.fingerprint(), list(cfg.image_keys), list(cfg.image_size),
-                    cfg.vision_grid, cfg.colour_cells]).encode(), digest_size=10,
-    ).hexdigest()
-    path = cache_dir / f"colour-{key}.npy"
-    if path.exists():
-        arr = np.load(path, mmap_mode="r")
-        if arr.shape[0] == frames.num_frames:
-            return arr
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    n, n_cam, g = frames.num_frames, len(cfg.image_keys), cfg.vision_grid**2
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(n, n_cam, g, vis.colour_dim))
-    bar = tqdm(total=n, desc="colour cells", unit="frame", disable=not progress)
-    for a, b, imgs in frames.iter_images(tuple(cfg.image_keys), batch):
-        stacked = np.concatenate([imgs[k] for k in cfg.image_keys])
-        cells = vis.colour_cells_u8(torch.from_numpy(np.ascontiguousarray(stacked)))
-        out[a:b] = cells.view(n_cam, b - a, g, -1).transpose(0, 1).numpy()
-        bar.update(b - a)
-    bar.close()
-    out.flush()
-    del out
-    os.replace(tmp, path)
-    return np.load(path, mmap_mode="r")
+    key = _cache_key([fingerprint or frames.fingerprint(), list(cfg.image_keys), list(cfg.image_size),
+                      cfg.vision_grid, cfg.colour_cells])
+    return _per_frame_cache(frames, cfg, cache_dir / f"colour-{key}.npy", batch, progress,
+                            "colour cells", np.uint8, vis.colour_dim, vis.colour_cells_u8)
 
 
 def _check_resume(state: dict, cfg: TrainConfig, fingerprint: str, out: Path) -> None:
