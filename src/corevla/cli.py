@@ -94,9 +94,12 @@ def cmd_report(a: argparse.Namespace) -> int:
 
 
 def cmd_mincomp(a: argparse.Namespace) -> int:
-    from corevla.bench.mincomp import measure_min_completion
+    from corevla.bench.mincomp import from_run, measure_min_completion
 
-    table = measure_min_completion(a.policy, a.episodes, a.seed_start, _csv(a.skills))
+    if a.from_run:
+        table = from_run(Path(a.from_run), a.policy, a.episodes, _csv(a.skills))
+    else:
+        table = measure_min_completion(a.policy, a.episodes, a.seed_start, _csv(a.skills))
     print(json.dumps(table, indent=2))
     return 0
 
@@ -196,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--episodes", type=int, default=20)
     m.add_argument("--seed-start", type=int, default=1000)
     m.add_argument("--skills", default="pick,push,pull,place,stack")
+    m.add_argument("--from-run", default=None,
+                   help="read M_A from the bare No-Switch records of this `corevla eval --out` folder instead")
     m.set_defaults(fn=cmd_mincomp)
 
     from corevla.bench.demo import DEMO_PAIR, DEMO_SEED, DEMO_TIMING

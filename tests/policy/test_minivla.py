@@ -431,3 +431,57 @@ def test_cached_training_tokens_equal_the_inference_tokens(tmp_path):
     c = vis.feature_dim
     assert torch.equal(live[..., c:], train_tokens[..., c:])  # colour cells: exact
     assert torch.allclose(live[..., :c], train_tokens[..., :c], atol=2e-2, rtol=2e-3)  # float16 cache
+
+
+def test_colour_image_reassembles_the_pooled_image():
+    """The keypoint net sees the image the colour cells tile: it must be the image itself
+    average-pooled to grid*r pixels, not a scrambled token layout."""
+    import torch
+    import torch.nn.functional as F
+
+    from corevla.policy.minivla.configuration import MiniVLAConfig
+    from corevla.policy.minivla.modeling import colour_image
+    from corevla.policy.minivla.policy import encoders_for
+
+    cfg = MiniVLAConfig()
+    vis, _ = encoders_for(cfg)
+    img = torch.from_numpy(np.random.default_rng(5).integers(0, 256, (2, 128, 128, 3), dtype=np.uint8))
+    img[0, 10:30, 90:120] = torch.tensor([255, 0, 0], dtype=torch.uint8)  # a red patch, top right
+    cells = vis.colour_cells_u8(img).float()
+    got = colour_image(cells, cfg.vision_grid, cfg.colour_cells)
+    want = torch.round(F.adaptive_avg_pool2d(img.permute(0, 3, 1, 2).float(), cfg.vision_grid * cfg.colour_cells))
+    assert torch.equal(got, want)
+
+
+def test_spatial_soft_argmax_finds_the_peak():
+    import torch
+
+    from corevla.policy.minivla.modeling import spatial_soft_argmax
+
+    logits = torch.zeros(1, 2, 32, 32)
+    logits[0, 0, 4, 28] = 50.0  # row 4 (top), column 28 (right)
+    kp = spatial_soft_argmax(logits)[0]
+    axis = torch.linspace(-1, 1, 32)
+    assert torch.allclose(kp[0, :2], torch.stack([axis[28], axis[4]]), atol=1e-4)
+    assert kp[0, 2] < 0.01 and kp[0, 4] > 40  # sharp and peaked
+    assert torch.allclose(kp[1, :2], torch.zeros(2), atol=1e-5) and kp[1, 4].abs() < 1e-5  # flat map: centre, no peak
+
+
+def test_keypoint_tokens_follow_the_instruction():
+    """The instruction-pooled keypoint queries make the prefix depend on which cube is named."""
+    import torch
+
+    from corevla.policy.minivla.configuration import MiniVLAConfig
+    from corevla.policy.minivla.modeling import MiniVLA
+
+    cfg = MiniVLAConfig()
+    model = MiniVLA(cfg, vision_dim=152 + 48, seed=0)
+    g = torch.Generator().manual_seed(0)
+    col = torch.randn(1, 2, 64, 48, generator=g)
+    text = torch.randn(2, 5, 384, generator=g)
+    mask = torch.ones(2, 5, dtype=torch.bool)
+    tok = model.keypoints(col.expand(2, -1, -1, -1), text, mask)
+    assert tok.shape == (2, 2 * (cfg.keypoint_heads + cfg.keypoint_static), cfg.prefix_width)
+    n = cfg.keypoint_heads
+    assert not torch.allclose(tok[0, :n], tok[1, :n])  # instruction-pooled queries differ
+    assert torch.allclose(tok[0, n : n + cfg.keypoint_static], tok[1, n : n + cfg.keypoint_static])  # static ones do not

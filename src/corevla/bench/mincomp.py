@@ -3,12 +3,16 @@
 Paper, Appendix "Perturbation Injection and Timing": M_A is measured per backbone over
 20 clean rollouts per skill; switch ticks are fractions of it. Results are merged into
 ``envs/langswitch/min_completion.json`` under the policy's name.
+
+``from_run`` reads the same figure from the bare No-Switch records of a ``corevla eval``
+run instead of rolling out again: per skill the first ``episodes`` seeds in seed order.
 """
 
 from __future__ import annotations
 
 import json
 from datetime import date
+from pathlib import Path
 
 from tqdm import tqdm
 
@@ -36,12 +40,38 @@ def measure_min_completion(policy: str, episodes: int, seed_start: int, skills: 
             m_a[skill] = min(steps)
             rates[skill] = len(steps) / episodes
     env.close()
+    return _merge(policy, m_a, rates, episodes, [seed_start, seed_start + episodes - 1])
+
+
+def from_run(run_dir: Path, policy: str, episodes: int, skills: list[str]) -> dict:
+    """M_A from the valid bare No-Switch episodes of an eval run (``episodes.jsonl``)."""
+    path = Path(run_dir) / "episodes.jsonl"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: give the --out folder of a `corevla eval` run")
+    recs = [json.loads(x) for x in path.read_text().splitlines() if x.strip().endswith("}")]
+    recs = [r for r in recs if r.get("family") == "no-switch" and r.get("method") == "bare" and r.get("valid")
+            and r.get("policy") == policy]
+    m_a, rates, first, last = {}, {}, [], []
+    for skill in skills:
+        mine = sorted((r for r in recs if r["task"] == skill), key=lambda r: r["seed"])[:episodes]
+        if len(mine) < episodes:
+            raise ValueError(f"{path}: {len(mine)} bare No-Switch {skill} episodes of {policy}, need {episodes}")
+        steps = [r["steps"] for r in mine if r["success"]]
+        if not steps:
+            raise RuntimeError(f"{policy} never succeeded at {skill} in {episodes} clean rollouts: M_A undefined")
+        m_a[skill], rates[skill] = min(steps), len(steps) / episodes
+        first.append(mine[0]["seed"])
+        last.append(mine[-1]["seed"])
+    return _merge(policy, m_a, rates, episodes, [min(first), max(last)])
+
+
+def _merge(policy: str, m_a: dict, rates: dict, episodes: int, seeds: list[int]) -> dict:
     table = json.loads(MIN_COMPLETION_FILE.read_text()) if MIN_COMPLETION_FILE.exists() else {}
     entry = table.get(policy, {})  # skills not measured now keep their earlier values
     table[policy] = dict(
         M_A={**entry.get("M_A", {}), **m_a},
         success_rate={**entry.get("success_rate", {}), **rates},
-        episodes=episodes, seeds=[seed_start, seed_start + episodes - 1], date=str(date.today()),
+        episodes=episodes, seeds=seeds, date=str(date.today()),
     )
     MIN_COMPLETION_FILE.write_text(json.dumps(table, indent=2, sort_keys=True) + "\n")
     return table[policy]

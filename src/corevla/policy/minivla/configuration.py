@@ -51,6 +51,14 @@ class MiniVLAConfig:
     # unimodal signal for *where* the instructed object is from the first frame on.
     subgoal_horizons: tuple[int, ...] = (32, 64, 128)
     subgoal_weight: float = 0.5
+    # Instruction-conditioned keypoints (spatial soft-argmax, Levine et al. 2016, over the
+    # raw colour image that the colour cells tile): per camera, ``keypoint_heads`` queries
+    # pooled from the instruction tokens and ``keypoint_static`` learned queries each give
+    # one prefix token carrying where their heatmap peaks. 0 = off (needs colour_cells).
+    # The colour word decides which cube to reach: these tokens make that a lookup.
+    keypoint_heads: int = 4
+    keypoint_static: int = 4
+    keypoint_width: int = 32
     # ---- trainable flow-matching action expert (runs K x euler_steps times per query)
     expert_width: int = 128  # D, also the suffix-latent dimension
     expert_layers: int = 4  # each attends jointly over [final prefix tokens; chunk tokens]
@@ -82,6 +90,8 @@ class MiniVLAConfig:
             bad("euler_steps must be >= 1")
         if self.latent_pool not in ("all", "last"):
             bad(f"latent_pool must be 'all' or 'last', got {self.latent_pool!r}")
+        if (self.keypoint_heads or self.keypoint_static) and not self.colour_cells:
+            bad("keypoints are computed on the colour cells; set colour_cells > 0")
         if not set(self.vision_blocks) <= set(range(16)):
             bad(f"vision_blocks must index EfficientNet-Lite0's 16 MBConv blocks, got {self.vision_blocks}")
 
@@ -106,6 +116,8 @@ class MiniVLAConfig:
         kw.setdefault("text_film", False)  # checkpoints from before FiLM have none
         kw.setdefault("subgoal_horizons", ())  # ... nor a subgoal head
         kw.setdefault("colour_cells", 0)  # ... nor raw colour channels
+        kw.setdefault("keypoint_heads", 0)  # ... nor keypoints
+        kw.setdefault("keypoint_static", 0)
         return cls(**kw)
 
     def digest(self) -> str:

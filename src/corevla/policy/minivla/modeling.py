@@ -4,7 +4,9 @@ Prefix (runs once per query). Frozen EfficientNet-Lite0 grid tokens of every cam
 frozen all-MiniLM-L6-v2 instruction tokens and the normalised 7-D state are projected to
 ``prefix_width``; the vision tokens are FiLM-modulated by the pooled instruction (RT-1's
 language-conditioned vision, so the colour words select which cube's tokens stand out);
-all get learned position embeddings and are fused by a small bidirectional transformer.
+all get learned position embeddings. With keypoints on, each camera's raw colour image
+also yields instruction-conditioned soft-argmax keypoint tokens (:class:`Keypoints`).
+All are fused by a small bidirectional transformer.
 Each action-expert layer projects the final prefix tokens to its own keys and values
 once per query (pi0's prefix KV cache); the K samples and all Euler steps of a
 query share them.
@@ -124,6 +126,88 @@ def sinusoidal_time(tau: torch.Tensor, dim: int, min_period: float = 4e-3, max_p
     return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
 
 
+def colour_image(cells: torch.Tensor, grid: int, r: int) -> torch.Tensor:
+    """Colour channels of the vision tokens [B, grid*grid, 3*r*r] (token-major, then cell
+    row, cell column, RGB; see FrozenVisionEncoder.colour_cells_u8) -> the image they tile,
+    [B, 3, grid*r, grid*r]."""
+    b = cells.shape[0]
+    x = cells.reshape(b, grid, grid, r, r, 3).permute(0, 5, 1, 3, 2, 4)  # [B, 3, g, r, g, r]
+    return x.reshape(b, 3, grid * r, grid * r)
+
+
+def spatial_soft_argmax(logits: torch.Tensor) -> torch.Tensor:
+    """Heatmap logits [B, Q, S, S] -> per query (x, y, std x, std y, peak) [B, Q, 5]:
+    the softmax-expected image coordinates in [-1, 1] (x right, y down), their spread and
+    the log-sum-exp above a flat map (large where one place matches; Levine et al. 2016)."""
+    b, q, s, _ = logits.shape
+    flat = logits.reshape(b, q, s * s)
+    p = flat.softmax(dim=-1).reshape(b, q, s, s)
+    axis = torch.linspace(-1.0, 1.0, s, dtype=logits.dtype)
+    px, py = p.sum(dim=2), p.sum(dim=3)  # marginals over columns (x) and rows (y)
+    ex, ey = (px * axis).sum(-1), (py * axis).sum(-1)
+    sx = ((px * (axis - ex[..., None]) ** 2).sum(-1) + 1e-6).sqrt()
+    sy = ((py * (axis - ey[..., None]) ** 2).sum(-1) + 1e-6).sqrt()
+    peak = torch.logsumexp(flat, dim=-1) - math.log(s * s) - flat.mean(dim=-1)
+    return torch.stack([ex, ey, sx, sy, peak], dim=-1)
+
+
+class Keypoints(nn.Module):
+    """Instruction-conditioned spatial soft-argmax over every camera's colour image.
+
+    A small conv net maps the raw colour image to per-pixel features; each query (per
+    camera: ``keypoint_heads`` pooled from the instruction tokens by learned attention, so
+    one can follow "the {c} cube" and another "the {a} cube", plus ``keypoint_static``
+    learned ones) scores every pixel, and :func:`spatial_soft_argmax` turns the heatmap
+    into one prefix token [x, y, spread, peak] (+ a learned embedding per camera and query)."""
+
+    def __init__(self, cfg: MiniVLAConfig):
+        super().__init__()
+        w, n_cam = cfg.keypoint_width, len(cfg.image_keys)
+        self.grid, self.r = cfg.vision_grid, cfg.colour_cells
+        self.n_text, self.n_static = cfg.keypoint_heads, cfg.keypoint_static
+        self.pixels = nn.Sequential(
+            nn.Conv2d(3, w, 1), nn.GELU(), nn.Conv2d(w, w // 2, 3, padding=1), nn.GELU(), nn.Conv2d(w // 2, w, 1)
+        )
+        if self.n_text:
+            self.text_queries = nn.Parameter(torch.zeros(self.n_text, TEXT_DIM))  # attention pooling
+            self.text_to_query = nn.Linear(TEXT_DIM, w)
+        if self.n_static:
+            self.static_queries = nn.Parameter(torch.zeros(n_cam, self.n_static, w))
+        self.embed = nn.Linear(5, cfg.prefix_width)
+        self.pos = nn.Parameter(torch.zeros(n_cam * (self.n_text + self.n_static), cfg.prefix_width))
+
+    def reset(self, g: torch.Generator) -> None:
+        """Fan-in scaled normal weights (the model-wide 0.02 init would flatten every heatmap)."""
+        with torch.no_grad():
+            for m in self.pixels:
+                if isinstance(m, nn.Conv2d):
+                    m.weight.normal_(0.0, 1.0 / math.sqrt(m.weight[0].numel()), generator=g)
+            for name in ("text_queries", "static_queries"):
+                if hasattr(self, name):
+                    getattr(self, name).normal_(0.0, 1.0, generator=g)
+            if self.n_text:
+                self.text_to_query.weight.normal_(0.0, 1.0 / math.sqrt(TEXT_DIM), generator=g)
+
+    def forward(self, colour: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+        """colour [B, n_cam, G, 3r^2] channels, text [B, L, 384], mask [B, L] -> tokens [B, n_cam*Q, Wp]."""
+        b, n_cam = colour.shape[:2]
+        img = colour_image(colour.reshape(b * n_cam, *colour.shape[2:]), self.grid, self.r)
+        f = self.pixels(img)  # [B*n_cam, w, S, S]
+        w = f.shape[1]
+        queries = []
+        if self.n_text:
+            att = torch.einsum("bld,qd->bql", text, self.text_queries) / math.sqrt(TEXT_DIM)
+            att = att.masked_fill(~text_mask[:, None, :], float("-inf")).softmax(dim=-1)
+            q = self.text_to_query(torch.einsum("bql,bld->bqd", att, text))  # [B, n_text, w]
+            queries.append(q[:, None].expand(b, n_cam, self.n_text, w))
+        if self.n_static:
+            queries.append(self.static_queries[None].expand(b, n_cam, self.n_static, w))
+        q = torch.cat(queries, dim=2).reshape(b * n_cam, -1, w)
+        logits = torch.einsum("nqw,nwhv->nqhv", q, f) / math.sqrt(w)
+        kp = spatial_soft_argmax(logits).reshape(b, -1, 5)
+        return self.embed(kp) + self.pos
+
+
 POS_SCALE = 0.3  # ~ std of a freshly initialised projection of a LayerNorm'd feature
 
 
@@ -165,6 +249,8 @@ class MiniVLA(nn.Module):
         self.text_proj = nn.Linear(TEXT_DIM, wp)
         self.text_pos = nn.Parameter(torch.zeros(cfg.text_max_tokens, wp))
         self.state_proj = nn.Linear(cfg.state_dim, wp)
+        if cfg.keypoint_heads or cfg.keypoint_static:
+            self.keypoints = Keypoints(cfg)
         self.prefix_blocks = nn.ModuleList(PrefixBlock(cfg) for _ in range(cfg.prefix_layers))
         self.prefix_norm = nn.LayerNorm(wp)
         if cfg.subgoal_horizons:  # training-only auxiliary head (see MiniVLAConfig)
@@ -190,6 +276,8 @@ class MiniVLA(nn.Module):
                 nn.init.trunc_normal_(p, std=0.02, a=-0.04, b=0.04, generator=g)
         if self.cfg.text_film:  # FiLM starts as the identity
             nn.init.zeros_(self.film.weight)
+        if hasattr(self, "keypoints"):
+            self.keypoints.reset(g)
         # Learned position embeddings start from sine-cosine tables at the scale of the
         # projected tokens, so where a token lies is visible from the first step.
         with torch.no_grad():
@@ -219,9 +307,13 @@ class MiniVLA(nn.Module):
         v = v + self.vision_pos
         t = self.text_proj(text) + self.text_pos[:lt]
         s = self.state_proj(state)[:, None]
-        x = torch.cat([v.reshape(b, -1, v.shape[-1]), t, s], dim=1)
+        parts = [v.reshape(b, -1, v.shape[-1]), t]
+        if hasattr(self, "keypoints"):
+            parts.append(self.keypoints(vision[..., -3 * self.cfg.colour_cells**2 :], text, text_mask))
+        x = torch.cat([*parts, s], dim=1)  # the state token stays last (subgoal head)
+        n_pre = parts[0].shape[1]
         valid = torch.cat(
-            [torch.ones(b, v.shape[1] * v.shape[2], dtype=torch.bool), text_mask, torch.ones(b, 1, dtype=torch.bool)],
+            [torch.ones(b, n_pre, dtype=torch.bool), text_mask, torch.ones(b, x.shape[1] - n_pre - lt, dtype=torch.bool)],
             dim=1,
         )
         bias = None

@@ -323,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--executed-steps", type=int, default=m.executed_steps, help="N, executed per query")
     ap.add_argument("--euler-steps", type=int, default=m.euler_steps)
     ap.add_argument("--vision-grid", type=int, default=m.vision_grid, help="vision tokens per camera: grid x grid")
+    ap.add_argument("--keypoint-heads", type=int, default=m.keypoint_heads,
+                    help="instruction-conditioned keypoints per camera (0 = off)")
+    ap.add_argument("--keypoint-static", type=int, default=m.keypoint_static, help="learned keypoints per camera")
     ap.add_argument("--init-from", default=None,
                     help="start a fresh run from this checkpoint's matching tensors (warm start)")
     ap.add_argument("--no-progress", action="store_true")
@@ -334,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     model = replace(
         MiniVLAConfig(), chunk_length=args.chunk_length, executed_steps=args.executed_steps,
         euler_steps=args.euler_steps, vision_grid=args.vision_grid,
+        keypoint_heads=args.keypoint_heads, keypoint_static=args.keypoint_static,
     )
     cfg = TrainConfig(
         steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed,

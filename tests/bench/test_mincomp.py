@@ -1,0 +1,44 @@
+"""M_A (minimum completion time): measured by rollouts, or read from an eval run."""
+
+import json
+
+import pytest
+
+import corevla.bench.mincomp as mc
+
+
+@pytest.fixture()
+def table(tmp_path, monkeypatch):
+    path = tmp_path / "min_completion.json"
+    path.write_text(json.dumps({"other": {"M_A": {"pick": 1}}}))
+    monkeypatch.setattr(mc, "MIN_COMPLETION_FILE", path)
+    return path
+
+
+def _rec(skill, seed, steps, success, **kw):
+    return dict(dict(family="no-switch", method="bare", valid=True, policy="p", task=skill, seed=seed, steps=steps,
+                     success=success), **kw)
+
+
+def test_from_run_takes_the_first_seeds_per_skill(tmp_path, table):
+    run = tmp_path / "run"
+    run.mkdir()
+    recs = [_rec("push", 3, 90, True), _rec("push", 1, 120, True), _rec("push", 2, 80, False),
+            _rec("push", 4, 50, True),  # past the first 3 seeds: not used
+            _rec("push", 0, 10, True, method="core"), _rec("push", 0, 10, True, valid=False)]
+    (run / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    got = mc.from_run(run, "p", 3, ["push"])
+    assert got["M_A"] == {"push": 90} and got["success_rate"] == {"push": pytest.approx(2 / 3)}
+    assert got["seeds"] == [1, 3]
+    saved = json.loads(table.read_text())
+    assert saved["p"]["M_A"] == {"push": 90} and saved["other"] == {"M_A": {"pick": 1}}  # others kept
+    with pytest.raises(ValueError, match="need 5"):
+        mc.from_run(run, "p", 5, ["push"])
+    with pytest.raises(FileNotFoundError, match="corevla eval"):
+        mc.from_run(tmp_path, "p", 1, ["push"])
+
+
+def test_measured_by_expert_rollouts(table):
+    got = mc.measure_min_completion("expert", 1, 1000, ["push"])
+    assert got["success_rate"] == {"push": 1.0} and 20 < got["M_A"]["push"] < 400
+    assert json.loads(table.read_text())["expert"]["M_A"]["push"] == got["M_A"]["push"]
