@@ -25,3 +25,28 @@ def test_record_validate_load_and_resume(tmp_path):
     assert np.mean(np.abs(st[1:, :6] - act[:-1, :6])) < 0.05
     # a rerun finds the episode and records nothing new
     assert record_dataset(out, episodes_per_skill=1, skills=["pick"], camera_size=64) == {"pick": 1}
+
+
+def test_object_masks_mark_the_named_cube(tmp_path):
+    """The keypoint labels: the named cube's first-frame mask lies on pixels of its colour."""
+    import cv2
+
+    from corevla.data import load_dataset
+    from corevla.envs.langswitch.demos import record_dataset
+    from corevla.envs.langswitch.instructions import COLORS, parse
+    from corevla.envs.langswitch.object_masks import first_grasp, record_object_masks
+
+    out = tmp_path / "demos"
+    record_dataset(out, episodes_per_skill=1, skills=["pick"], camera_size=64)
+    d = np.load(record_object_masks(out, tmp_path / "masks.npz", grid=32, progress=False))
+    ds = load_dataset(out)
+    assert d["masks"].shape == (1, 2, 3, 32, 32) and d["valid"][0].tolist() == [[True, False, False]] * 2
+    assert np.isclose(d["masks"][0, 0, 0].sum(), 1.0)
+    grasp = first_grasp(ds.frames["action"][:, 6])
+    assert grasp is not None and d["until"][0].tolist() == [grasp, 1]
+    img = cv2.resize(ds.frames["observation.images.base"][0], (32, 32), interpolation=cv2.INTER_AREA).astype(float)
+    m = d["masks"][0, 0, 0]
+    mean_rgb = (img * m[..., None]).sum((0, 1))
+    want = np.array(COLORS[parse(ds.episode_task[0]).color])
+    assert np.argmax(mean_rgb) == np.argmax(want)  # the dominant channel of the named colour
+    assert np.linalg.norm(mean_rgb / mean_rgb.sum() - want / want.sum()) < 0.25

@@ -480,8 +480,42 @@ def test_keypoint_tokens_follow_the_instruction():
     col = torch.randn(1, 2, 64, 48, generator=g)
     text = torch.randn(2, 5, 384, generator=g)
     mask = torch.ones(2, 5, dtype=torch.bool)
-    tok = model.keypoints(col.expand(2, -1, -1, -1), text, mask)
+    tok, kp, _ = model.keypoints(col.expand(2, -1, -1, -1), text, mask)
+    assert kp.shape == (2, 2, cfg.keypoint_heads + cfg.keypoint_static, 5)
     assert tok.shape == (2, 2 * (cfg.keypoint_heads + cfg.keypoint_static), cfg.prefix_width)
     n = cfg.keypoint_heads
     assert not torch.allclose(tok[0, :n], tok[1, :n])  # instruction-pooled queries differ
     assert torch.allclose(tok[0, n : n + cfg.keypoint_static], tok[1, n : n + cfg.keypoint_static])  # static ones do not
+
+
+def test_keypoint_mask_loss_rewards_heatmaps_on_the_labelled_cube(tmp_path):
+    import torch
+
+    from corevla.policy.minivla.configuration import MiniVLAConfig
+    from corevla.policy.minivla.data import load_training_frames
+    from corevla.policy.minivla.train import keypoint_mask_loss, keypoint_mask_targets
+
+    n = 6  # two episodes of 3 frames
+    d = {"images": {k: np.zeros((n, 128, 128, 3), np.uint8) for k in ("base", "wrist")},
+         "state": np.zeros((n, 7), np.float32), "action": np.zeros((n, 7), np.float32),
+         "episode_index": np.array([0, 0, 0, 1, 1, 1]), "tasks": ["a", "b"]}
+    frames = load_training_frames(d, ("base", "wrist"), progress=False)
+    masks = np.zeros((2, 2, 3, 32, 32), np.float32)
+    masks[:, :, 0, 5, 7] = 1.0
+    valid = np.zeros((2, 2, 3), bool)
+    valid[:, :, 0] = True
+    np.savez(tmp_path / "m.npz", masks=masks, valid=valid, until=np.array([[2, 1], [3, 1]]),
+             cameras=np.array(["base", "wrist"]), episode_index=np.array([0, 1]))
+    t = keypoint_mask_targets(tmp_path / "m.npz", frames, MiniVLAConfig())
+    assert t["labelled"][:, 0, 0].tolist() == [True, True, False, True, True, True]  # base: until 2 / 3
+    assert t["labelled"][:, 1, 0].tolist() == [True, False, False, True, False, False]  # wrist: frame 0
+    on, off = torch.zeros(n, 2, 8, 32, 32), torch.zeros(n, 2, 8, 32, 32)
+    on[:, :, 0, 5, 7] = 20.0
+    off[:, :, 0, 20, 20] = 20.0
+    idx = torch.arange(n)
+    assert keypoint_mask_loss(on, t, idx) < 0.01 < 10.0 < keypoint_mask_loss(off, t, idx)
+    off[2, :, 0] = 0.0  # an unlabelled frame does not count
+    sub = torch.tensor([0, 1, 3, 4, 5])
+    assert torch.isclose(keypoint_mask_loss(off, t, idx), keypoint_mask_loss(off[sub], t, sub))
+    with pytest.raises(ValueError, match="keypoint_heads"):
+        keypoint_mask_targets(tmp_path / "m.npz", frames, MiniVLAConfig(keypoint_heads=2))

@@ -141,6 +141,7 @@ class TrainConfig:
     log_every: int = 50
     feature_batch: int = 32  # frames per frozen-encoder batch when caching features
     threads: int = 1  # torch threads
+    keypoint_mask_weight: float = 0.1  # weight of the object-mask keypoint loss (with --object-masks)
     model: MiniVLAConfig = field(default_factory=MiniVLAConfig)
 
     def __post_init__(self):

@@ -151,6 +151,9 @@ def spatial_soft_argmax(logits: torch.Tensor) -> torch.Tensor:
     return torch.stack([ex, ey, sx, sy, peak], dim=-1)
 
 
+KEYPOINT_SCALE = 10.0  # initial logit scale of the keypoint heatmaps (cosine similarity x scale)
+
+
 class Keypoints(nn.Module):
     """Instruction-conditioned spatial soft-argmax over every camera's colour image.
 
@@ -173,6 +176,9 @@ class Keypoints(nn.Module):
             self.text_to_query = nn.Linear(TEXT_DIM, w)
         if self.n_static:
             self.static_queries = nn.Parameter(torch.zeros(n_cam, self.n_static, w))
+        # Heatmap logits are scaled cosine similarities (CLIP's learned logit scale): a
+        # near-flat softmax of small dot products would give the queries no gradient.
+        self.log_scale = nn.Parameter(torch.tensor(math.log(KEYPOINT_SCALE)))
         self.embed = nn.Linear(5, cfg.prefix_width)
         self.pos = nn.Parameter(torch.zeros(n_cam * (self.n_text + self.n_static), cfg.prefix_width))
 
@@ -187,9 +193,18 @@ class Keypoints(nn.Module):
                     getattr(self, name).normal_(0.0, 1.0, generator=g)
             if self.n_text:
                 self.text_to_query.weight.normal_(0.0, 1.0 / math.sqrt(TEXT_DIM), generator=g)
+            self.log_scale.fill_(math.log(KEYPOINT_SCALE))
 
-    def forward(self, colour: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
-        """colour [B, n_cam, G, 3r^2] channels, text [B, L, 384], mask [B, L] -> tokens [B, n_cam*Q, Wp]."""
+    def forward(self, colour: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """colour [B, n_cam, G, 3r^2] channels, text [B, L, 384], mask [B, L] -> prefix tokens
+        [B, n_cam*Q, Wp], the keypoints [B, n_cam, Q, 5] they embed and the heatmap logits."""
+        logits = self.heatmaps(colour, text, text_mask)
+        kp = spatial_soft_argmax(logits.flatten(0, 1)).reshape(*logits.shape[:3], 5)
+        return self.embed(kp.flatten(1, 2)) + self.pos, kp, logits
+
+    def heatmaps(self, colour: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+        """Heatmap logits [B, n_cam, Q, S, S] (text queries first, then the static ones)."""
         b, n_cam = colour.shape[:2]
         img = colour_image(colour.reshape(b * n_cam, *colour.shape[2:]), self.grid, self.r)
         f = self.pixels(img)  # [B*n_cam, w, S, S]
@@ -203,9 +218,9 @@ class Keypoints(nn.Module):
         if self.n_static:
             queries.append(self.static_queries[None].expand(b, n_cam, self.n_static, w))
         q = torch.cat(queries, dim=2).reshape(b * n_cam, -1, w)
-        logits = torch.einsum("nqw,nwhv->nqhv", q, f) / math.sqrt(w)
-        kp = spatial_soft_argmax(logits).reshape(b, -1, 5)
-        return self.embed(kp) + self.pos
+        q, f = F.normalize(q, dim=-1), F.normalize(f, dim=1)
+        logits = torch.einsum("nqw,nwhv->nqhv", q, f) * self.log_scale.exp()
+        return logits.reshape(b, n_cam, *logits.shape[1:])
 
 
 POS_SCALE = 0.3  # ~ std of a freshly initialised projection of a LayerNorm'd feature
@@ -253,8 +268,13 @@ class MiniVLA(nn.Module):
             self.keypoints = Keypoints(cfg)
         self.prefix_blocks = nn.ModuleList(PrefixBlock(cfg) for _ in range(cfg.prefix_layers))
         self.prefix_norm = nn.LayerNorm(wp)
-        if cfg.subgoal_horizons:  # training-only auxiliary head (see MiniVLAConfig)
-            self.subgoal_head = nn.Linear(wp, cfg.state_dim * len(cfg.subgoal_horizons))
+        if cfg.subgoal_horizons:  # training-only auxiliary heads (see MiniVLAConfig)
+            n_sg = cfg.state_dim * len(cfg.subgoal_horizons)
+            self.subgoal_head = nn.Linear(wp, n_sg)
+            if cfg.keypoint_heads:  # the same subgoal from the instruction keypoints alone
+                n_kp = len(cfg.image_keys) * cfg.keypoint_heads * 5
+                self.keypoint_subgoal_head = nn.Sequential(
+                    nn.Linear(n_kp + cfg.state_dim, 2 * wp), nn.GELU(), nn.Linear(2 * wp, n_sg))
         # action expert
         self.action_in_proj = nn.Linear(cfg.action_dim, we)
         self.action_time_mlp_in = nn.Linear(2 * we, we)
@@ -289,10 +309,13 @@ class MiniVLA(nn.Module):
 
     # ------------------------------------------------------------------ prefix
     def embed_prefix(
-        self, vision: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, state: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        self, vision: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, state: torch.Tensor,
+        with_aux: bool = False,
+    ):
         """vision [B,n_cam,G,C], text [B,L,384], text_mask [B,L] bool, normalised state [B,S]
-        -> final prefix tokens [B,P,Wp] and the padding bias [B,1,1,P] (None without padding)."""
+        -> final prefix tokens [B,P,Wp] and the padding bias [B,1,1,P] (None without padding),
+        and with ``with_aux`` a dict of the keypoints [B,n_cam,Q,5] and their heatmap logits
+        [B,n_cam,Q,S,S] (empty without keypoints), for the training losses."""
         b = vision.shape[0]
         lt = text.shape[1]
         if lt > self.cfg.text_max_tokens:
@@ -308,8 +331,11 @@ class MiniVLA(nn.Module):
         t = self.text_proj(text) + self.text_pos[:lt]
         s = self.state_proj(state)[:, None]
         parts = [v.reshape(b, -1, v.shape[-1]), t]
+        aux = {}
         if hasattr(self, "keypoints"):
-            parts.append(self.keypoints(vision[..., -3 * self.cfg.colour_cells**2 :], text, text_mask))
+            tokens, aux["keypoints"], aux["heatmaps"] = self.keypoints(
+                vision[..., -3 * self.cfg.colour_cells**2 :], text, text_mask)
+            parts.append(tokens)
         x = torch.cat([*parts, s], dim=1)  # the state token stays last (subgoal head)
         n_pre = parts[0].shape[1]
         valid = torch.cat(
@@ -321,11 +347,20 @@ class MiniVLA(nn.Module):
             bias = torch.zeros(valid.shape, dtype=x.dtype).masked_fill(~valid, float("-inf"))[:, None, None, :]
         for blk in self.prefix_blocks:
             x = blk(x, bias)
+        if with_aux:
+            return self.prefix_norm(x), bias, aux
         return self.prefix_norm(x), bias
 
     def subgoal(self, prefix: torch.Tensor) -> torch.Tensor:
         """Auxiliary prediction from the final state token: [B, n_horizons * state_dim]."""
         return self.subgoal_head(prefix[:, -1])
+
+    def keypoint_subgoal(self, kp: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The same prediction from the instruction keypoints [B,n_cam,Q,5] and the
+        normalised state only: a short gradient path that teaches the text queries to
+        find the named cube (where the arm goes next is where that cube is)."""
+        text_kp = kp[:, :, : self.cfg.keypoint_heads].flatten(1)
+        return self.keypoint_subgoal_head(torch.cat([text_kp, state], dim=-1))
 
     def prefix_cache(self, prefix: torch.Tensor, samples: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per-expert-layer prefix keys/values [B*K,h,P,d], computed once per query."""

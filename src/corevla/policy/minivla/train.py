@@ -116,6 +116,39 @@ def colour_cache(
                             "colour cells", np.uint8, vis.colour_dim, vis.colour_cells_u8)
 
 
+def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) -> dict:
+    """Per-frame heatmap targets from an object-masks file: the episode of every frame,
+    the masks [E, n_cam, slots, S*S] and which (frame, camera, slot) are labelled."""
+    d = np.load(path)
+    e = len(frames.episode_from)
+    if d["masks"].shape[0] != e or list(d["cameras"]) != list(mcfg.image_keys):
+        raise ValueError(f"{path}: masks of {d['masks'].shape[0]} episodes / cameras {list(d['cameras'])}, the data "
+                         f"has {e} episodes / cameras {list(mcfg.image_keys)}; record them for this dataset")
+    if frames.episode_index is not None and not np.array_equal(d["episode_index"], frames.episode_index):
+        raise ValueError(f"{path}: episode indices differ from the dataset's; record the masks again")
+    slots = d["masks"].shape[2]
+    if mcfg.keypoint_heads < slots:
+        raise ValueError(f"object masks label {slots} cubes; the model has {mcfg.keypoint_heads} keypoint_heads")
+    side = mcfg.vision_grid * mcfg.colour_cells
+    if d["masks"].shape[-1] != side:
+        raise ValueError(f"{path}: {d['masks'].shape[-1]}-pixel masks, the keypoint heatmaps are {side}")
+    ep = np.repeat(np.arange(e), frames.episode_to - frames.episode_from)
+    offset = np.arange(frames.num_frames) - frames.episode_from[ep]
+    labelled = d["valid"][ep] & (offset[:, None, None] < d["until"][ep][:, :, None])
+    return dict(episode=torch.from_numpy(ep), labelled=torch.from_numpy(labelled),
+                masks=torch.from_numpy(d["masks"].reshape(e, *d["masks"].shape[1:3], -1)))
+
+
+def keypoint_mask_loss(heatmaps: torch.Tensor, targets: dict, idx: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy between the first instruction keypoints' heatmaps [B, n_cam, Q, S, S]
+    and the labelled cube masks of frames ``idx`` (mean over labelled maps; 0 if none)."""
+    slots = targets["masks"].shape[2]
+    logp = heatmaps[:, :, :slots].flatten(3).log_softmax(dim=-1)
+    ce = -(targets["masks"][targets["episode"][idx]] * logp).sum(-1)  # [B, n_cam, slots]
+    w = targets["labelled"][idx].to(ce.dtype)
+    return (ce * w).sum() / w.sum().clamp_min(1.0)
+
+
 def _check_resume(state: dict, cfg: TrainConfig, fingerprint: str, out: Path) -> None:
     old = TrainConfig.from_dict(state["config"]).to_dict()
     new = cfg.to_dict()
@@ -142,6 +175,7 @@ def train(
     resume: bool = True,
     progress: bool = True,
     init_from: str | os.PathLike | None = None,
+    object_masks: str | os.PathLike | None = None,
 ) -> dict:
     """Train minivla on ``data`` into the checkpoint directory ``out``.
 
@@ -151,6 +185,9 @@ def train(
     resume: continue from ``out`` if it holds a checkpoint (default), else start over.
     init_from: a fresh run starts from this checkpoint's tensors where names and shapes
     match (e.g. after adding a head); ignored when resuming.
+    object_masks: the named cubes' first-frame masks (envs/langswitch/object_masks.py);
+    adds a cross-entropy between them and the instruction keypoints' heatmaps, weight
+    ``keypoint_mask_weight`` (training-only supervision; inference never sees them).
     Returns a summary: step, steps, losses [(step, loss)], seconds, paths.
     """
     cfg = config or TrainConfig()
@@ -199,6 +236,8 @@ def train(
     if mcfg.subgoal_horizons:
         sg = frames.subgoal_deltas(tuple(mcfg.subgoal_horizons))
         subgoal = torch.from_numpy((sg - sg.mean(0)) / np.maximum(sg.std(0), 1e-3))
+
+    masks = None if object_masks is None else keypoint_mask_targets(object_masks, frames, mcfg)
 
     # ---- model, optimiser, random stream
     model = MiniVLA(mcfg, vision_dim, seed=cfg.seed)
@@ -270,10 +309,16 @@ def train(
         if col_cells is not None:
             vis = torch.cat([vis, colour_channels(torch.from_numpy(np.asarray(col_cells[idx.numpy()])))], dim=-1)
         tid = task_id_t[idx]
-        prefix, bias = model.embed_prefix(vis, text_feats[tid], text_mask[tid], state_n[idx])
+        prefix, bias, aux = model.embed_prefix(vis, text_feats[tid], text_mask[tid], state_n[idx], with_aux=True)
+        kp = aux.get("keypoints")
         loss = model.flow_matching_loss(prefix, bias, targets[idx], noise, tau)
+        if masks is not None:
+            loss = loss + cfg.keypoint_mask_weight * keypoint_mask_loss(aux["heatmaps"], masks, idx)
         if subgoal is not None:
-            loss = loss + mcfg.subgoal_weight * torch.nn.functional.mse_loss(model.subgoal(prefix), subgoal[idx])
+            mse = torch.nn.functional.mse_loss
+            loss = loss + mcfg.subgoal_weight * mse(model.subgoal(prefix), subgoal[idx])
+            if hasattr(model, "keypoint_subgoal_head"):
+                loss = loss + mcfg.subgoal_weight * mse(model.keypoint_subgoal(kp, state_n[idx]), subgoal[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip, foreach=False)
@@ -326,6 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--keypoint-heads", type=int, default=m.keypoint_heads,
                     help="instruction-conditioned keypoints per camera (0 = off)")
     ap.add_argument("--keypoint-static", type=int, default=m.keypoint_static, help="learned keypoints per camera")
+    ap.add_argument("--object-masks", default=None,
+                    help="named cubes' first-frame masks (envs/langswitch/object_masks.py) to supervise the keypoints")
+    ap.add_argument("--keypoint-mask-weight", type=float, default=d.keypoint_mask_weight)
     ap.add_argument("--init-from", default=None,
                     help="start a fresh run from this checkpoint's matching tensors (warm start)")
     ap.add_argument("--no-progress", action="store_true")
@@ -341,11 +389,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     cfg = TrainConfig(
         steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed,
-        ckpt_every=args.ckpt_every, threads=args.threads, model=model,
+        ckpt_every=args.ckpt_every, threads=args.threads, model=model, keypoint_mask_weight=args.keypoint_mask_weight,
     )
     try:
         res = train(args.data, args.out, config=cfg, stop_after=args.stop_after, resume=not args.no_resume,
-                    progress=not args.no_progress, init_from=args.init_from)
+                    progress=not args.no_progress, init_from=args.init_from, object_masks=args.object_masks)
     except (ValueError, FileNotFoundError) as e:
         print(f"corevla train: error: {e}", file=sys.stderr)
         return 2

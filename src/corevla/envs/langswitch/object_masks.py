@@ -1,0 +1,90 @@
+"""Where the instructed cubes are in a demonstration's first frames (training-only labels).
+
+minivla's instruction keypoints (policy/minivla/modeling.py, ``Keypoints``) learn to find
+the cube an instruction names. Their only signal through the flow-matching loss is weak,
+so training can add a direct one: for every demonstration, the simulator's instance
+segmentation of the named cubes at frame 0 (the episode is reset from its recorded seed),
+area-pooled to the keypoint heatmap grid. The policy never sees these at inference.
+
+Slots per episode: 0 = the manipulated cube (the top cube of a stack), 1 and 2 = the two
+base cubes of a stack (empty for the other skills). A mask holds while the scene is still
+as at frame 0 in that camera: the static base camera until the gripper first changes (the
+first grasp) or, for push and pull (gripper closed throughout), 40 % of the episode; the
+wrist camera, which moves with the arm, at frame 0 only.
+
+File (``np.savez``): ``masks`` [E, n_cam, 3, S, S] float32 (each valid map sums to 1),
+``valid`` [E, n_cam, 3] bool, ``until`` [E, n_cam] int (frames 0 .. until-1 are labelled),
+``episode_index`` [E], ``cameras``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+CAMERAS = ("base", "wrist")
+SLOTS = 3
+NO_GRASP_FRACTION = 0.4
+
+
+def first_grasp(gripper: np.ndarray) -> int | None:
+    """First frame whose gripper target differs from frame 0's by > 30 % of its range."""
+    span = float(np.abs(gripper).max())
+    moved = np.nonzero(np.abs(gripper - gripper[0]) > 0.3 * span)[0] if span > 0 else []
+    return int(moved[0]) if len(moved) else None
+
+
+def pooled_mask(seg: np.ndarray, sid: int, grid: int) -> np.ndarray:
+    """Instance ``sid`` of a segmentation image as area fractions on a grid x grid map."""
+    import cv2
+
+    m = (seg == sid).astype(np.float32)
+    return cv2.resize(m, (grid, grid), interpolation=cv2.INTER_AREA)
+
+
+def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, progress: bool = True) -> Path:
+    """Reset every demonstration's scene and write its named cubes' masks to ``out``."""
+    import pyarrow.parquet as pq
+
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.pairs import draw_instructions
+
+    root = Path(dataset)
+    src_file = root / "meta" / "corevla_sources.jsonl"
+    if not src_file.exists():
+        raise FileNotFoundError(f"{src_file} not found: masks need a dataset written by `corevla data langswitch`")
+    sources = [json.loads(x) for x in src_file.read_text().splitlines() if x.strip()]
+    table = pq.read_table(sorted((root / "data").glob("*/*.parquet")), columns=["episode_index", "action"])
+    ep_col = table.column("episode_index").to_numpy()
+    grip = np.stack(table.column("action").to_numpy(zero_copy_only=False))[:, 6]
+    size = json.loads((root / "meta" / "info.json").read_text())["features"]["observation.images.base"]["shape"][0]
+    env = LangSwitchEnv(camera_size=int(size))
+    n = len(sources)
+    masks = np.zeros((n, len(CAMERAS), SLOTS, grid, grid), np.float32)
+    valid = np.zeros((n, len(CAMERAS), SLOTS), bool)
+    until = np.zeros((n, len(CAMERAS)), np.int64)
+    try:
+        for j, src in enumerate(tqdm(sources, desc="object masks", unit="ep", disable=not progress)):
+            skill, seed = src["extra"]["skill"], int(src["extra"]["seed"])
+            ins = draw_instructions(seed, skill)[0]
+            env.reset(seed, ins)
+            obs = env.observe(with_frames=True)
+            names = [ins.color, *(ins.base or ())]
+            for c, cam in enumerate(CAMERAS):
+                for s, name in enumerate(names):
+                    m = pooled_mask(obs.frames[cam].segmentation, obs.seg_ids[name], grid)
+                    if m.sum() > 0.25:  # at least a quarter of a heatmap cell visible
+                        masks[j, c, s], valid[j, c, s] = m / m.sum(), True
+            g = grip[ep_col == int(src["episode_index"])]
+            grasp = first_grasp(g)
+            until[j] = (grasp if grasp is not None else int(NO_GRASP_FRACTION * len(g)), 1)
+    finally:
+        env.close()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, masks=masks, valid=valid, until=until, cameras=np.array(CAMERAS),
+                        episode_index=np.array([int(s["episode_index"]) for s in sources]))
+    return out
