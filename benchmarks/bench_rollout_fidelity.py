@@ -213,8 +213,6 @@ def run(out: Path, policy_name: str, anchors: int, seed_start: int = 0, stop_aft
     cv2.setNumThreads(1)
     from corevla.config import CoReConfig
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.envs.langswitch.pairs import load_min_completion
-    from corevla.envs.langswitch.planner import Planner
     from corevla.imagine import nearest_object
 
     if anchors < 1:
@@ -237,32 +235,21 @@ def run(out: Path, policy_name: str, anchors: int, seed_start: int = 0, stop_aft
                          "use another --out or --fresh")
     seen = {r["seed"] for r in done}
     valid = sum(1 for r in done if r["valid"])
-    m_a = load_min_completion("expert")
     env = LangSwitchEnv(camera_size=h)
-    planner = None
-    seed, new = seed_start, 0
+    new = 0
     bar = tqdm(total=anchors, initial=min(valid, anchors), desc="anchors", unit="anchor", disable=quiet)
     try:
-        while valid < anchors and (stop_after is None or new < stop_after):
-            if seed in seen:
-                seed += 1
-                continue
-            spec = sf.anchor_spec(seed, m_a)
-            if planner is None:
-                env.reset(spec.seed, spec.old)
-                planner = Planner(env)
-            a = sf.drive_to_switch(env, planner, spec, capture_every=meta.executed_steps)
+        todo = sf.iter_anchors(env, seed_start, seen, capture_every=meta.executed_steps) if valid < anchors else ()
+        for seed, spec, a, _ in todo:
             if isinstance(a, str):
                 sf._append(a_path, dict(seed=seed, pair=spec.task, timing=spec.timing, valid=False, reason=a,
                                         policy=meta.name))
-                seed += 1
                 continue
             near, dist = nearest_object(a.emb.tcp_of(a.q), dict(a.scene.objects), a.emb.half_extents(), a.held)
             if dist < config.d_prox:  # imagination would stop at once: nothing to compare
                 a.synth.close()
                 sf._append(a_path, dict(sf.anchor_info(a), valid=False, policy=meta.name,
                                         reason=f"anchor in contact: TCP {dist * 100:.1f} cm from {near} (< d_prox)"))
-                seed += 1
                 continue
             try:
                 rec = run_anchor(a, env, policy, config, paired)
@@ -270,8 +257,10 @@ def run(out: Path, policy_name: str, anchors: int, seed_start: int = 0, stop_aft
                 a.synth.close()
             rec["policy"] = meta.name
             sf._append(a_path, rec)
-            valid, new, seed = valid + 1, new + 1, seed + 1
+            valid, new = valid + 1, new + 1
             bar.update(1)
+            if valid >= anchors or (stop_after is not None and new >= stop_after):
+                break
     finally:
         bar.close()
         env.close()

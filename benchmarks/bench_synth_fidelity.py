@@ -437,6 +437,25 @@ def _append(p: Path, rec: dict) -> None:
         f.write(json.dumps(rec) + "\n")
 
 
+def iter_anchors(env, seed_start: int, seen: set[int], capture_every: int = CAPTURE_EVERY):
+    """Walk seeds from ``seed_start``, skipping ``seen``: yields (seed, spec, anchor, planner),
+    the anchor a :class:`SwitchAnchor` at the switch or the reason string it is invalid.
+    The caller closes each anchor's synthesizer; the planner is built on the first reset."""
+    from corevla.envs.langswitch.pairs import load_min_completion
+    from corevla.envs.langswitch.planner import Planner
+
+    m_a = load_min_completion("expert")
+    planner, seed = None, seed_start
+    while True:
+        if seed not in seen:
+            spec = anchor_spec(seed, m_a)
+            if planner is None:
+                env.reset(spec.seed, spec.old)
+                planner = Planner(env)
+            yield seed, spec, drive_to_switch(env, planner, spec, capture_every=capture_every), planner
+        seed += 1
+
+
 def run(out: Path, anchors: int, n_states: int, seed_start: int = 0, stop_after: int | None = None,
         figure_states: int = 4, fresh: bool = False, camera_size: int = 128, quiet: bool = False) -> dict:
     """Run (or resume) the benchmark into ``out``; returns the summary dict."""
@@ -447,8 +466,6 @@ def run(out: Path, anchors: int, n_states: int, seed_start: int = 0, stop_after:
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.envs.langswitch.pairs import load_min_completion
-    from corevla.envs.langswitch.planner import Planner
 
     if anchors < 1 or n_states < 1:
         raise ValueError(f"need at least one anchor and one state per anchor, got {anchors} and {n_states}")
@@ -462,24 +479,14 @@ def run(out: Path, anchors: int, n_states: int, seed_start: int = 0, stop_after:
     done = _read_jsonl(a_path)
     seen = {r["seed"] for r in done}
     valid = sum(1 for r in done if r["valid"])
-    m_a = load_min_completion("expert")
     env = LangSwitchEnv(camera_size=camera_size)
-    planner = None
-    seed, new = seed_start, 0
+    new = 0
     bar = tqdm(total=anchors, initial=min(valid, anchors), desc="anchors", unit="anchor", disable=quiet)
     try:
-        while valid < anchors and (stop_after is None or new < stop_after):
-            if seed in seen:
-                seed += 1
-                continue
-            spec = anchor_spec(seed, m_a)
-            if planner is None:
-                env.reset(spec.seed, spec.old)
-                planner = Planner(env)
-            a = drive_to_switch(env, planner, spec)
+        todo = iter_anchors(env, seed_start, seen) if valid < anchors else ()
+        for seed, spec, a, planner in todo:
             if isinstance(a, str):
                 _append(a_path, dict(seed=seed, pair=spec.task, timing=spec.timing, valid=False, reason=a))
-                seed += 1
                 continue
             rng = np.random.default_rng([seed, 0x5F1D])
             try:
@@ -498,8 +505,10 @@ def run(out: Path, anchors: int, n_states: int, seed_start: int = 0, stop_after:
             for rec in recs:
                 _append(s_path, rec)
             _append(a_path, dict(anchor_info(a), valid=True, states=len(recs)))
-            valid, new, seed = valid + 1, new + 1, seed + 1
+            valid, new = valid + 1, new + 1
             bar.update(1)
+            if valid >= anchors or (stop_after is not None and new >= stop_after):
+                break
     finally:
         bar.close()
         env.close()
