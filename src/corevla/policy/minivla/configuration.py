@@ -59,6 +59,9 @@ class MiniVLAConfig:
     keypoint_heads: int = 4
     keypoint_static: int = 4
     keypoint_width: int = 32
+    # The final prefix state token, projected, is added to every chunk token of the expert
+    # (besides the joint attention): a short path from the keypoints/subgoal to the actions.
+    state_token_to_expert: bool = True
     # ---- trainable flow-matching action expert (runs K x euler_steps times per query)
     expert_width: int = 128  # D, also the suffix-latent dimension
     expert_layers: int = 4  # each attends jointly over [final prefix tokens; chunk tokens]
@@ -118,6 +121,7 @@ class MiniVLAConfig:
         kw.setdefault("colour_cells", 0)  # ... nor raw colour channels
         kw.setdefault("keypoint_heads", 0)  # ... nor keypoints
         kw.setdefault("keypoint_static", 0)
+        kw.setdefault("state_token_to_expert", False)
         return cls(**kw)
 
     def digest(self) -> str:

@@ -280,6 +280,8 @@ class MiniVLA(nn.Module):
         self.action_time_mlp_in = nn.Linear(2 * we, we)
         self.action_time_mlp_out = nn.Linear(we, we)
         self.chunk_pos = nn.Parameter(torch.zeros(cfg.chunk_length, we))
+        if cfg.state_token_to_expert:  # zero-initialised: a warm start begins unchanged
+            self.expert_cond = nn.Linear(wp, we)
         self.expert_blocks = nn.ModuleList(ExpertBlock(cfg) for _ in range(cfg.expert_layers))
         self.expert_norm = nn.LayerNorm(we)
         self.action_out_proj = nn.Linear(we, cfg.action_dim)
@@ -298,6 +300,8 @@ class MiniVLA(nn.Module):
             nn.init.zeros_(self.film.weight)
         if hasattr(self, "keypoints"):
             self.keypoints.reset(g)
+        if hasattr(self, "expert_cond"):
+            nn.init.zeros_(self.expert_cond.weight)
         # Learned position embeddings start from sine-cosine tables at the scale of the
         # projected tokens, so where a token lies is visible from the first step.
         with torch.no_grad():
@@ -366,16 +370,28 @@ class MiniVLA(nn.Module):
         """Per-expert-layer prefix keys/values [B*K,h,P,d], computed once per query."""
         return [blk.cache(prefix, samples) for blk in self.expert_blocks]
 
+    def expert_condition(self, prefix: torch.Tensor, samples: int) -> torch.Tensor | None:
+        """The final state token projected to the expert width [B*K, D] (``state_token_to_expert``):
+        added to every chunk token, a direct path from what the prefix found (the keypoints,
+        the subgoal) to the actions; None when off."""
+        if not hasattr(self, "expert_cond"):
+            return None
+        return self.expert_cond(prefix[:, -1]).repeat_interleave(samples, dim=0)
+
     # ------------------------------------------------------------------ suffix
     def velocity(
-        self, x: torch.Tensor, tau: torch.Tensor, kv: list, mask: torch.Tensor | None
+        self, x: torch.Tensor, tau: torch.Tensor, kv: list, mask: torch.Tensor | None,
+        cond: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """x_tau [N,H,A] (N = B*K chunks), tau [N], kv from :meth:`prefix_cache`, mask from
-        :func:`suffix_mask` -> velocity [N,H,A] and suffix hidden h [N,H,D]."""
+        :func:`suffix_mask`, cond from :meth:`expert_condition` -> velocity [N,H,A] and
+        suffix hidden h [N,H,D]."""
         a = self.action_in_proj(x)
         t = sinusoidal_time(tau, self.cfg.expert_width)[:, None, :].expand_as(a)
         z = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([a, t], dim=-1))))
         z = z + self.chunk_pos
+        if cond is not None:
+            z = z + cond[:, None, :]
         for blk, layer_kv in zip(self.expert_blocks, kv):
             z = blk(z, layer_kv, mask)
         h = self.expert_norm(z)
@@ -395,12 +411,13 @@ class MiniVLA(nn.Module):
         dt = -1.0 / steps
         b, n, hl, ad = noise.shape
         kv = self.prefix_cache(prefix, n)
+        cond = self.expert_condition(prefix, n)
         mask = suffix_mask(bias, n, hl)
         x = noise.reshape(b * n, hl, ad)
         latent = torch.zeros(b * n, self.cfg.expert_width)
         for i in range(steps):
             tau = torch.full((b * n,), 1.0 + i * dt)
-            v, h = self.velocity(x, tau, kv, mask)
+            v, h = self.velocity(x, tau, kv, mask, cond)
             x = x + dt * v
             hm = h.mean(dim=1)
             latent = (latent + hm) if self.cfg.latent_pool == "all" else hm
@@ -417,7 +434,8 @@ class MiniVLA(nn.Module):
         prefix from :meth:`embed_prefix`; target a and noise eps [B,H,A]; tau [B]."""
         x_tau = tau[:, None, None] * noise + (1 - tau[:, None, None]) * target
         kv = self.prefix_cache(prefix, 1)
-        v, _ = self.velocity(x_tau, tau, kv, suffix_mask(bias, 1, target.shape[1]))
+        cond = self.expert_condition(prefix, 1)
+        v, _ = self.velocity(x_tau, tau, kv, suffix_mask(bias, 1, target.shape[1]), cond)
         return F.mse_loss(v, noise - target)
 
 
