@@ -121,6 +121,10 @@ def cmd_data(a: argparse.Namespace) -> int:
         Path(a.out), a.episodes_per_skill, _csv(a.skills), workers=a.workers, seed_start=a.seed_start, camera_size=a.camera_size
     )
     print(f"clean episodes per skill: {counts}; dataset at {a.out}")
+    if a.object_masks:
+        from corevla.envs.langswitch.object_masks import MASKS_FILE, record_object_masks
+
+        print(f"object masks (minivla keypoint labels): {record_object_masks(Path(a.out), Path(a.out) / MASKS_FILE)}")
     return 0
 
 
@@ -222,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--workers", type=int, default=1)
     r.add_argument("--seed-start", type=int, default=100_000)
     r.add_argument("--camera-size", type=int, default=128)
+    r.add_argument("--object-masks", action="store_true",
+                   help="also write DIR/object_masks.npz, the named cubes' masks for `corevla train --object-masks`")
     r.set_defaults(fn=cmd_data)
 
     c = sub.add_parser("calibrate", help="fit a detection bank from successful rollouts of a policy")

@@ -36,9 +36,15 @@ def test_object_masks_mark_the_named_cube(tmp_path):
     from corevla.envs.langswitch.instructions import COLORS, parse
     from corevla.envs.langswitch.object_masks import first_grasp, record_object_masks
 
+    from corevla.cli import main
+
     out = tmp_path / "demos"
     record_dataset(out, episodes_per_skill=1, skills=["pick"], camera_size=64)
     d = np.load(record_object_masks(out, tmp_path / "masks.npz", grid=32, progress=False))
+    # the CLI on the finished dataset records nothing new and writes the same masks beside it
+    assert main(["data", "langswitch", "--episodes-per-skill", "1", "--skills", "pick", "--camera-size", "64",
+                 "--out", str(out), "--object-masks"]) == 0
+    assert np.array_equal(np.load(out / "object_masks.npz")["masks"], d["masks"])
     ds = load_dataset(out)
     assert d["masks"].shape == (1, 2, 3, 32, 32) and d["valid"][0].tolist() == [[True, False, False]] * 2
     assert np.isclose(d["masks"][0, 0, 0].sum(), 1.0)

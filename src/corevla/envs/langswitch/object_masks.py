@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 CAMERAS = ("base", "wrist")
+MASKS_FILE = "object_masks.npz"  # beside the dataset (`corevla data langswitch --object-masks`)
 SLOTS = 3
 NO_GRASP_FRACTION = 0.4
 
