@@ -46,10 +46,11 @@ def test_object_masks_mark_the_named_cube(tmp_path):
                  "--out", str(out), "--object-masks"]) == 0
     assert np.array_equal(np.load(out / "object_masks.npz")["masks"], d["masks"])
     ds = load_dataset(out)
-    assert d["masks"].shape == (1, 2, 3, 32, 32) and d["valid"][0].tolist() == [[True, False, False]] * 2
+    assert d["masks"].shape == (1, 2, 3, 32, 32) and d["valid"][0, 0].tolist() == [True, True, False]  # cube, marker
     assert np.isclose(d["masks"][0, 0, 0].sum(), 1.0)
     grasp = first_grasp(ds.frames["action"][:, 6])
-    assert grasp is not None and d["until"][0].tolist() == [grasp, 1]
+    n = ds.num_frames
+    assert grasp is not None and d["until"][0].tolist() == [[grasp, n, n], [1, 1, 1]]
     img = cv2.resize(ds.frames["observation.images.base"][0], (32, 32), interpolation=cv2.INTER_AREA).astype(float)
     m = d["masks"][0, 0, 0]
     mean_rgb = (img * m[..., None]).sum((0, 1))

@@ -6,15 +6,17 @@ so training can add a direct one: for every demonstration, the simulator's insta
 segmentation of the named cubes at frame 0 (the episode is reset from its recorded seed),
 area-pooled to the keypoint heatmap grid. The policy never sees these at inference.
 
-Slots per episode: 0 = the manipulated cube (the top cube of a stack), 1 and 2 = the two
-base cubes of a stack (empty for the other skills). A mask holds while the scene is still
-as at frame 0 in that camera: the static base camera until the gripper first changes (the
-first grasp) or, for push and pull (gripper closed throughout), 40 % of the episode; the
-wrist camera, which moves with the arm, at frame 0 only.
+Slots per episode: 0 = the manipulated cube (the top cube of a stack); 1 = the goal
+marker (pick) or bin (place), or the first base cube of a stack; 2 = the second base
+cube of a stack (empty otherwise). A mask holds while its object is still where it was
+at frame 0 in that camera. In the static base camera: the manipulated cube until the
+gripper first changes (the first grasp) or, for push and pull (gripper closed
+throughout), 40 % of the episode; markers, bins and base cubes never move (clean
+demonstrations), so the whole episode. The wrist camera moves with the arm: frame 0.
 
 File (``np.savez``): ``masks`` [E, n_cam, 3, S, S] float32 (each valid map sums to 1),
-``valid`` [E, n_cam, 3] bool, ``until`` [E, n_cam] int (frames 0 .. until-1 are labelled),
-``episode_index`` [E], ``cameras``.
+``valid`` [E, n_cam, 3] bool, ``until`` [E, n_cam, 3] int (frames 0 .. until-1 are
+labelled), ``episode_index`` [E], ``cameras``.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, pr
     n = len(sources)
     masks = np.zeros((n, len(CAMERAS), SLOTS, grid, grid), np.float32)
     valid = np.zeros((n, len(CAMERAS), SLOTS), bool)
-    until = np.zeros((n, len(CAMERAS)), np.int64)
+    until = np.zeros((n, len(CAMERAS), SLOTS), np.int64)
     try:
         for j, src in enumerate(tqdm(sources, desc="object masks", unit="ep", disable=not progress)):
             skill, seed = src["extra"]["skill"], int(src["extra"]["seed"])
@@ -74,6 +76,8 @@ def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, pr
             env.reset(seed, ins)
             obs = env.observe(with_frames=True)
             names = [ins.color, *(ins.base or ())]
+            if ins.skill in ("pick", "place"):
+                names.append(f"{'marker' if ins.skill == 'pick' else 'bin'}_{ins.slot}")
             for c, cam in enumerate(CAMERAS):
                 for s, name in enumerate(names):
                     m = pooled_mask(obs.frames[cam].segmentation, obs.seg_ids[name], grid)
@@ -81,7 +85,9 @@ def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, pr
                         masks[j, c, s], valid[j, c, s] = m / m.sum(), True
             g = grip[ep_col == int(src["episode_index"])]
             grasp = first_grasp(g)
-            until[j] = (grasp if grasp is not None else int(NO_GRASP_FRACTION * len(g)), 1)
+            until[j, 0] = (len(g), len(g), len(g))  # base camera: static goals and base cubes
+            until[j, 0, 0] = grasp if grasp is not None else int(NO_GRASP_FRACTION * len(g))
+            until[j, 1] = 1  # wrist camera: frame 0
     finally:
         env.close()
     out = Path(out)

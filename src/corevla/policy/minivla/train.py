@@ -134,7 +134,8 @@ def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) 
         raise ValueError(f"{path}: {d['masks'].shape[-1]}-pixel masks, the keypoint heatmaps are {side}")
     ep = np.repeat(np.arange(e), frames.episode_to - frames.episode_from)
     offset = np.arange(frames.num_frames) - frames.episode_from[ep]
-    labelled = d["valid"][ep] & (offset[:, None, None] < d["until"][ep][:, :, None])
+    until = d["until"] if d["until"].ndim == 3 else d["until"][:, :, None]  # [E, n_cam(, slots)]
+    labelled = d["valid"][ep] & (offset[:, None, None] < until[ep])
     return dict(episode=torch.from_numpy(ep), labelled=torch.from_numpy(labelled),
                 masks=torch.from_numpy(d["masks"].reshape(e, *d["masks"].shape[1:3], -1)))
 
