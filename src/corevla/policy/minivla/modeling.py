@@ -343,7 +343,8 @@ class MiniVLA(nn.Module):
         x = torch.cat([*parts, s], dim=1)  # the state token stays last (subgoal head)
         n_pre = parts[0].shape[1]
         valid = torch.cat(
-            [torch.ones(b, n_pre, dtype=torch.bool), text_mask, torch.ones(b, x.shape[1] - n_pre - lt, dtype=torch.bool)],
+            [torch.ones(b, n_pre, dtype=torch.bool), text_mask,
+             torch.ones(b, x.shape[1] - n_pre - lt, dtype=torch.bool)],
             dim=1,
         )
         bias = None

@@ -142,7 +142,7 @@ def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) 
 
 def keypoint_mask_loss(heatmaps: torch.Tensor, targets: dict, idx: torch.Tensor) -> torch.Tensor:
     """Cross-entropy between the first instruction keypoints' heatmaps [B, n_cam, Q, S, S]
-    and the labelled cube masks of frames ``idx`` (mean over labelled maps; 0 if none)."""
+    and the labelled object masks of frames ``idx`` (mean over labelled maps; 0 if none)."""
     slots = targets["masks"].shape[2]
     logp = heatmaps[:, :, :slots].flatten(3).log_softmax(dim=-1)
     ce = -(targets["masks"][targets["episode"][idx]] * logp).sum(-1)  # [B, n_cam, slots]
@@ -186,7 +186,7 @@ def train(
     resume: continue from ``out`` if it holds a checkpoint (default), else start over.
     init_from: a fresh run starts from this checkpoint's tensors where names and shapes
     match (e.g. after adding a head); ignored when resuming.
-    object_masks: the named cubes' first-frame masks (envs/langswitch/object_masks.py);
+    object_masks: masks of the instructed cubes and goals (envs/langswitch/object_masks.py);
     adds a cross-entropy between them and the instruction keypoints' heatmaps, weight
     ``keypoint_mask_weight`` (training-only supervision; inference never sees them).
     Returns a summary: step, steps, losses [(step, loss)], seconds, paths.
@@ -373,7 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="instruction-conditioned keypoints per camera (0 = off)")
     ap.add_argument("--keypoint-static", type=int, default=m.keypoint_static, help="learned keypoints per camera")
     ap.add_argument("--object-masks", default=None,
-                    help="named cubes' first-frame masks (envs/langswitch/object_masks.py) to supervise the keypoints")
+                    help="masks of the instructed cubes and goals (`corevla data langswitch --object-masks`) "
+                    "that supervise the keypoints")
     ap.add_argument("--keypoint-mask-weight", type=float, default=d.keypoint_mask_weight)
     ap.add_argument("--init-from", default=None,
                     help="start a fresh run from this checkpoint's matching tensors (warm start)")
