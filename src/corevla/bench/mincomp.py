@@ -29,40 +29,38 @@ def measure_min_completion(policy: str, episodes: int, seed_start: int, skills: 
     m_a, rates = {}, {}
     with tqdm(total=episodes * len(skills), desc=f"M_A {policy}", unit="ep") as bar:
         for skill in skills:
-            steps = []
+            recs = []
             for seed in range(seed_start, seed_start + episodes):
-                rec = run_episode(env, ctrl, make_spec(seed, skill, None, None))
-                if rec["success"]:
-                    steps.append(rec["steps"])
+                recs.append(run_episode(env, ctrl, make_spec(seed, skill, None, None)))
                 bar.update(1)
-            if not steps:
-                raise RuntimeError(f"{policy} never succeeded at {skill} in {episodes} clean rollouts: M_A undefined")
-            m_a[skill] = min(steps)
-            rates[skill] = len(steps) / episodes
+            m_a[skill], rates[skill] = _earliest_success(policy, skill, recs)
     env.close()
     return _merge(policy, m_a, rates, episodes, [seed_start, seed_start + episodes - 1])
 
 
 def from_run(run_dir: Path, policy: str, episodes: int, skills: list[str]) -> dict:
-    """M_A from the valid bare No-Switch episodes of an eval run (``episodes.jsonl``)."""
-    path = Path(run_dir) / "episodes.jsonl"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: give the --out folder of a `corevla eval` run")
-    recs = [json.loads(x) for x in path.read_text().splitlines() if x.strip().endswith("}")]
-    recs = [r for r in recs if r.get("family") == "no-switch" and r.get("method") == "bare" and r.get("valid")
+    """M_A from the valid bare No-Switch episodes of an eval run (its checked records)."""
+    from corevla.bench.report import load_runs
+
+    recs = [r for r, _ in load_runs([Path(run_dir)])[0]
+            if r.get("family") == "no-switch" and r.get("method") == "bare" and r.get("valid")
             and r.get("policy") == policy]
-    m_a, rates, first, last = {}, {}, [], []
+    m_a, rates, seeds = {}, {}, []
     for skill in skills:
         mine = sorted((r for r in recs if r["task"] == skill), key=lambda r: r["seed"])[:episodes]
         if len(mine) < episodes:
-            raise ValueError(f"{path}: {len(mine)} bare No-Switch {skill} episodes of {policy}, need {episodes}")
-        steps = [r["steps"] for r in mine if r["success"]]
-        if not steps:
-            raise RuntimeError(f"{policy} never succeeded at {skill} in {episodes} clean rollouts: M_A undefined")
-        m_a[skill], rates[skill] = min(steps), len(steps) / episodes
-        first.append(mine[0]["seed"])
-        last.append(mine[-1]["seed"])
-    return _merge(policy, m_a, rates, episodes, [min(first), max(last)])
+            raise ValueError(f"{run_dir}: {len(mine)} bare No-Switch {skill} episodes of {policy}, need {episodes}")
+        m_a[skill], rates[skill] = _earliest_success(policy, skill, mine)
+        seeds += [r["seed"] for r in mine]
+    return _merge(policy, m_a, rates, episodes, [min(seeds), max(seeds)])
+
+
+def _earliest_success(policy: str, skill: str, recs: list[dict]) -> tuple[int, float]:
+    """M_A (the earliest success step) and the success rate of clean episode records."""
+    steps = [r["steps"] for r in recs if r["success"]]
+    if not steps:
+        raise RuntimeError(f"{policy} never succeeded at {skill} in {len(recs)} clean rollouts: M_A undefined")
+    return min(steps), len(steps) / len(recs)
 
 
 def _merge(policy: str, m_a: dict, rates: dict, episodes: int, seeds: list[int]) -> dict:
