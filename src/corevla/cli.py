@@ -227,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--seed-start", type=int, default=100_000)
     r.add_argument("--camera-size", type=int, default=128)
     r.add_argument("--object-masks", action="store_true",
-                   help="also write DIR/object_masks.npz, the named cubes' masks for `corevla train --object-masks`")
+                   help="also write DIR/object_masks.npz, the instructed objects' masks for `corevla train --object-masks`")
     r.set_defaults(fn=cmd_data)
 
     c = sub.add_parser("calibrate", help="fit a detection bank from successful rollouts of a policy")

@@ -31,12 +31,11 @@ def test_object_masks_mark_the_named_cube(tmp_path):
     """The keypoint labels: the named cube's first-frame mask lies on pixels of its colour."""
     import cv2
 
+    from corevla.cli import main
     from corevla.data import load_dataset
     from corevla.envs.langswitch.demos import record_dataset
     from corevla.envs.langswitch.instructions import COLORS, parse
     from corevla.envs.langswitch.object_masks import first_grasp, record_object_masks
-
-    from corevla.cli import main
 
     out = tmp_path / "demos"
     record_dataset(out, episodes_per_skill=1, skills=["pick"], camera_size=64)

@@ -49,30 +49,33 @@ def pooled_mask(seg: np.ndarray, sid: int, grid: int) -> np.ndarray:
 
 
 def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, progress: bool = True) -> Path:
-    """Reset every demonstration's scene and write its named cubes' masks to ``out``."""
-    import pyarrow.parquet as pq
-
+    """Reset every demonstration's scene and write the masks of the objects its instruction
+    names to ``out``."""
+    from corevla.data import load_dataset
+    from corevla.data.schema import SOURCES_PATH
     from corevla.envs.langswitch.env import LangSwitchEnv
     from corevla.envs.langswitch.pairs import draw_instructions
 
     root = Path(dataset)
-    src_file = root / "meta" / "corevla_sources.jsonl"
+    src_file = root / SOURCES_PATH
     if not src_file.exists():
         raise FileNotFoundError(f"{src_file} not found: masks need a dataset written by `corevla data langswitch`")
-    sources = [json.loads(x) for x in src_file.read_text().splitlines() if x.strip()]
-    table = pq.read_table(sorted((root / "data").glob("*/*.parquet")), columns=["episode_index", "action"])
-    ep_col = table.column("episode_index").to_numpy()
-    grip = np.stack(table.column("action").to_numpy(zero_copy_only=False))[:, 6]
-    size = json.loads((root / "meta" / "info.json").read_text())["features"]["observation.images.base"]["shape"][0]
-    env = LangSwitchEnv(camera_size=int(size))
+    by_episode = {int(r["episode_index"]): r["extra"] for r in map(json.loads, src_file.read_text().splitlines())}
+    ds = load_dataset(root, keys=["action"], progress=False)
+    sources = [by_episode[int(i)] for i in ds.episode_index]
+    size = int(ds.info["features"]["observation.images.base"]["shape"][0])
+    env = LangSwitchEnv(camera_size=size)
     n = len(sources)
     masks = np.zeros((n, len(CAMERAS), SLOTS, grid, grid), np.float32)
     valid = np.zeros((n, len(CAMERAS), SLOTS), bool)
     until = np.zeros((n, len(CAMERAS), SLOTS), np.int64)
     try:
         for j, src in enumerate(tqdm(sources, desc="object masks", unit="ep", disable=not progress)):
-            skill, seed = src["extra"]["skill"], int(src["extra"]["seed"])
-            ins = draw_instructions(seed, skill)[0]
+            seed = int(src["seed"])
+            ins = draw_instructions(seed, src["skill"])[0]
+            if ins.text != ds.episode_task[j]:
+                raise ValueError(f"{root}: episode {ds.episode_index[j]} says {ds.episode_task[j]!r}, its seed "
+                                 f"draws {ins.text!r}: the dataset was not recorded by this corevla version")
             env.reset(seed, ins)
             obs = env.observe(with_frames=True)
             names = [ins.color, *(ins.base or ())]
@@ -83,9 +86,9 @@ def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, pr
                     m = pooled_mask(obs.frames[cam].segmentation, obs.seg_ids[name], grid)
                     if m.sum() > 0.25:  # at least a quarter of a heatmap cell visible
                         masks[j, c, s], valid[j, c, s] = m / m.sum(), True
-            g = grip[ep_col == int(src["episode_index"])]
+            g = ds.frames["action"][ds.episode_from[j] : ds.episode_to[j], 6]
             grasp = first_grasp(g)
-            until[j, 0] = (len(g), len(g), len(g))  # base camera: static goals and base cubes
+            until[j, 0] = len(g)  # base camera: goals and base cubes stay put
             until[j, 0, 0] = grasp if grasp is not None else int(NO_GRASP_FRACTION * len(g))
             until[j, 1] = 1  # wrist camera: frame 0
     finally:
@@ -93,5 +96,5 @@ def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, pr
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, masks=masks, valid=valid, until=until, cameras=np.array(CAMERAS),
-                        episode_index=np.array([int(s["episode_index"]) for s in sources]))
+                        episode_index=ds.episode_index)
     return out
