@@ -117,8 +117,12 @@ def cmd_data(a: argparse.Namespace) -> int:
 
     if a.bench != "langswitch":
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
+    if a.object_masks and a.takeover_policy:
+        raise SystemExit("--object-masks labels the scene as reset from each seed; takeover episodes start from "
+                         "wherever the policy left it, so they get none (drop --object-masks)")
     counts = record_dataset(
-        Path(a.out), a.episodes_per_skill, _csv(a.skills), workers=a.workers, seed_start=a.seed_start, camera_size=a.camera_size
+        Path(a.out), a.episodes_per_skill, _csv(a.skills), workers=a.workers, seed_start=a.seed_start,
+        camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries,
     )
     print(f"clean episodes per skill: {counts}; dataset at {a.out}")
     if a.object_masks:
@@ -228,6 +232,11 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--camera-size", type=int, default=128)
     r.add_argument("--object-masks", action="store_true",
                    help="also write DIR/object_masks.npz, the instructed objects' masks for `corevla train --object-masks`")
+    r.add_argument("--takeover-policy", default=None,
+                   help="record takeover episodes: this policy runs first, then the expert takes over (DAgger-style); "
+                        "use a --seed-start disjoint from the clean demonstrations'")
+    r.add_argument("--takeover-queries", type=int, default=30,
+                   help="the policy runs 1..N queries (drawn from the seed) before the takeover")
     r.set_defaults(fn=cmd_data)
 
     c = sub.add_parser("calibrate", help="fit a detection bank from successful rollouts of a policy")

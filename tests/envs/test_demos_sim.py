@@ -56,3 +56,38 @@ def test_object_masks_mark_the_named_cube(tmp_path):
     want = np.array(COLORS[parse(ds.episode_task[0]).color])
     assert np.argmax(mean_rgb) == np.argmax(want)  # the dominant channel of the named colour
     assert np.linalg.norm(mean_rgb / mean_rgb.sum() - want / want.sum()) < 0.25
+
+
+def test_takeover_episodes_start_where_the_policy_left_the_robot(tmp_path):
+    """DAgger-style takeover: the (real, untrained) minivla runs first, then the expert
+    takes over from that state; only the expert's frames are recorded."""
+    import json
+
+    from corevla.data import load_dataset
+    from corevla.data.schema import SOURCES_PATH
+    from corevla.envs.langswitch.demos import record_dataset, takeover_query
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.policy.minivla import MiniVLAPolicy
+    from corevla.policy.minivla.weights import save_weights
+
+    pol = MiniVLAPolicy.untrained(seed=0)
+    ckpt = tmp_path / "untrained.safetensors"
+    save_weights(ckpt, pol.model, pol.normalizer, pol.cfg, {"step": 0})
+    out = tmp_path / "takeover"
+    seed = 300_000
+    assert record_dataset(out, 1, skills=["push"], seed_start=seed, takeover_policy=str(ckpt), takeover_max_query=2) == {"push": 1}
+    src = [json.loads(line) for line in (out / SOURCES_PATH).read_text().splitlines()]
+    kept = src[0]["extra"]
+    assert kept["takeover_query"] == takeover_query(kept["seed"], 2) and kept["takeover_policy"].startswith("minivla@")
+    ds = load_dataset(out)
+    env = LangSwitchEnv(camera_size=128)
+    try:
+        env.reset(kept["seed"])
+        home = env.proprio()
+    finally:
+        env.close()
+    first = ds.frames["observation.state"][0]
+    assert np.abs(first[:6] - home[:6]).max() > 1e-3  # the policy moved the arm before the takeover
+    assert ds.num_frames > 20
+    with pytest.raises(ValueError, match="takeover_max_query"):
+        record_dataset(out, 1, skills=["push"], takeover_policy=str(ckpt), takeover_max_query=0)

@@ -293,6 +293,32 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(frames, tmp_path)
         train(frames, tmp_path / "part", config=replace(cfg, lr=5e-4), progress=False)
 
 
+def _split(frames: dict, rows: slice) -> dict:
+    return {"images": {k: v[rows] for k, v in frames["images"].items()}, "state": frames["state"][rows],
+            "action": frames["action"][rows], "episode_index": frames["episode_index"][rows], "tasks": frames["tasks"]}
+
+
+def test_several_sources_train_as_their_concatenation(frames, tmp_path):
+    """demonstrations + takeover episodes: a list of sources is one training set, episode
+    boundaries kept (chunks never cross from one source into the next)."""
+    from corevla.policy.minivla.data import concat_frames
+
+    a, b = _split(frames, slice(0, 30)), _split(frames, slice(30, 72))
+    keys = ("base", "wrist")
+    whole = load_training_frames(frames, keys)
+    both = concat_frames([load_training_frames(a, keys), load_training_frames(b, keys)])
+    assert np.array_equal(both.chunk_index(16), whole.chunk_index(16))
+    assert both.episode_task == whole.episode_task and both.fingerprint() != whole.fingerprint()
+    cfg = fast_config(steps=6)
+    ref = train(frames, tmp_path / "one", config=cfg, progress=False)
+    two = train([a, b], tmp_path / "two", config=cfg, progress=False)
+    np.testing.assert_allclose([v for _, v in two["losses"]], [v for _, v in ref["losses"]], rtol=1e-3)
+    small = _split(make_frames(1, episodes=2), slice(0, 12))
+    small["state"] = small["state"][:, :6]
+    with pytest.raises(ValueError, match="disagree"):
+        concat_frames([load_training_frames(a, keys), load_training_frames(small, keys)])
+
+
 def test_train_command_on_a_lerobot_v3_dataset(frames, tmp_path):
     """`corevla train` entry point reading a dataset written by corevla.data (image storage)."""
     from corevla.data import DatasetWriter, langswitch_features
@@ -517,5 +543,9 @@ def test_keypoint_mask_loss_rewards_heatmaps_on_the_labelled_cube(tmp_path):
     off[2, :, 0] = 0.0  # an unlabelled frame does not count
     sub = torch.tensor([0, 1, 3, 4, 5])
     assert torch.isclose(keypoint_mask_loss(off, t, idx), keypoint_mask_loss(off[sub], t, sub))
+    # frames of further sources (takeover episodes) follow unlabelled
+    longer = keypoint_mask_targets(tmp_path / "m.npz", frames, MiniVLAConfig(), total=n + 4)
+    assert longer["labelled"].shape[0] == n + 4 and not longer["labelled"][n:].any()
+    assert torch.equal(longer["labelled"][:n], t["labelled"])
     with pytest.raises(ValueError, match="keypoint_heads"):
         keypoint_mask_targets(tmp_path / "m.npz", frames, MiniVLAConfig(keypoint_heads=2))

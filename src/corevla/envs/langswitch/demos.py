@@ -6,6 +6,14 @@ instruction string. "Clean" here: the expert succeeds in its first attempt with 
 planning failure or retry; other seeds are rejected (and remembered, so a rerun does not
 try them again). Per skill, the kept episodes are the first N clean seeds upward from
 ``seed_start`` whatever the number of workers.
+
+**Takeover episodes** (``takeover_policy``): a DAgger-style variant (Ross et al. 2011;
+"expert takeover" as in HG-DAgger). The policy runs for a number of queries drawn from
+the seed, then the scripted expert, which starts from whatever state the scene is in,
+takes over; only the expert's frames are recorded, and only when it succeeds cleanly.
+They label the states the policy itself reaches (a missed grasp, a cube knocked aside)
+with how the expert recovers from them; a behaviour-cloned policy never sees those in
+clean demonstrations.
 """
 
 from __future__ import annotations
@@ -30,16 +38,33 @@ def episode_id(skill: str, seed: int) -> int:
     return SKILLS.index(skill) * EPISODE_ID_STRIDE + (seed - SEED_START) % EPISODE_ID_STRIDE
 
 
-def record_episode(env, planner, skill: str, seed: int, cap: int = CAP) -> tuple[dict | None, str, str]:
+def takeover_query(seed: int, max_query: int) -> int:
+    """Policy queries before the expert takes over a takeover episode: 1..max_query, from the seed."""
+    return int(np.random.default_rng([seed, 7]).integers(1, max_query + 1))
+
+
+def record_episode(
+    env, planner, skill: str, seed: int, cap: int = CAP, policy=None, max_query: int = 0
+) -> tuple[dict | None, str, str]:
     """Roll the expert out with rendering at every control step.
 
-    Returns (frames or None when rejected, instruction text, reason).
+    With ``policy``, the policy first runs for ``takeover_query(seed, max_query)`` queries
+    (not recorded), then the expert takes over from that state. Returns (frames or None
+    when rejected, instruction text, reason).
     """
     from corevla.envs.langswitch.expert import ScriptedExpert
     from corevla.envs.langswitch.pairs import draw_instructions
 
     ins = draw_instructions(seed, skill)[0]
     env.reset(seed, ins)
+    if policy is not None:
+        from corevla.bench.controllers import PolicyController
+
+        ctrl = PolicyController(policy)
+        ctrl.start(env, ins, seed)
+        for _ in range(takeover_query(seed, max_query) * ctrl.n_exec):
+            if env.step(ctrl.act()):
+                return None, ins.text, "the policy succeeded before the takeover"
     expert = ScriptedExpert(env, ins, planner, attempts=1)
     base, wrist, state, action = [], [], [], []
     for _ in range(cap):
@@ -70,7 +95,7 @@ def record_episode(env, planner, skill: str, seed: int, cap: int = CAP) -> tuple
 _W: dict = {}
 
 
-def _init_worker(root: str, camera_size: int) -> None:
+def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -79,19 +104,31 @@ def _init_worker(root: str, camera_size: int) -> None:
     from corevla.envs.langswitch.planner import Planner
 
     env = LangSwitchEnv(camera_size=camera_size)
+    policy = None
+    if takeover_policy is not None:
+        from corevla.policy.registry import load_policy
+
+        policy = load_policy(takeover_policy)
     _W.update(
         env=env,
         planner=Planner(env),
         writer=DatasetWriter(root, langswitch_features(camera_size, camera_size), 20, "xarm6"),
+        policy=policy,
+        policy_name=takeover_policy,
+        max_query=max_query,
     )
 
 
 def _work(job: tuple[str, int]) -> tuple[str, int, bool, str, int]:
     skill, seed = job
-    frames, text, reason = record_episode(_W["env"], _W["planner"], skill, seed)
+    pol = _W["policy"]
+    frames, text, reason = record_episode(_W["env"], _W["planner"], skill, seed, policy=pol, max_query=_W["max_query"])
     if frames is None:
         return skill, seed, False, reason, 0
-    _W["writer"].add_episode(frames, text, episode_id=episode_id(skill, seed), extra=dict(skill=skill, seed=seed))
+    extra = dict(skill=skill, seed=seed)
+    if pol is not None:
+        extra.update(takeover_policy=pol.metadata.name, takeover_query=takeover_query(seed, _W["max_query"]))
+    _W["writer"].add_episode(frames, text, episode_id=episode_id(skill, seed), extra=extra)
     return skill, seed, True, "", len(frames["action"])
 
 
@@ -103,8 +140,15 @@ def record_dataset(
     seed_start: int = SEED_START,
     camera_size: int = 128,
     consolidate: bool = True,
+    takeover_policy: str | None = None,
+    takeover_max_query: int = 30,
 ) -> dict:
-    """Record (or resume recording) demonstrations into ``out``; returns counts per skill."""
+    """Record (or resume recording) demonstrations into ``out``; returns counts per skill.
+
+    takeover_policy: record takeover episodes instead (see the module docstring): the
+    policy (a name or checkpoint path) runs 1..``takeover_max_query`` queries first."""
+    if takeover_policy is not None and takeover_max_query < 1:
+        raise ValueError(f"takeover_max_query must be >= 1, got {takeover_max_query}")
     from corevla.data import DatasetWriter, langswitch_features
     from corevla.data import consolidate as consolidate_dataset
 
@@ -148,9 +192,10 @@ def record_dataset(
     bar = tqdm(total=episodes_per_skill * len(skills), desc="demos", unit="ep", dynamic_ncols=True)
     jobs = plan_round()
     ctx = mp.get_context("spawn")
-    pool = ctx.Pool(workers, initializer=_init_worker, initargs=(str(out), camera_size)) if workers > 1 else None
+    init = (str(out), camera_size, takeover_policy, takeover_max_query)
+    pool = ctx.Pool(workers, initializer=_init_worker, initargs=init) if workers > 1 else None
     if pool is None:
-        _init_worker(str(out), camera_size)
+        _init_worker(*init)
     n_frames = 0
     try:
         while jobs:

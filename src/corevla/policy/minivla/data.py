@@ -40,6 +40,7 @@ class TrainingFrames:
     image_hw: dict[str, tuple[int, int]]  # camera -> (height, width)
     root: Path | None = None  # dataset directory when images are streamed
     episode_index: np.ndarray | None = None  # [E] dataset episode indices (streamed sets)
+    parts_fingerprint: str | None = None  # set by concat_frames: the hash of its parts' fingerprints
 
     @property
     def num_frames(self) -> int:
@@ -96,6 +97,8 @@ class TrainingFrames:
         """Hash of what training reads (detects a changed dataset on resume): the vectors,
         episodes and tasks, plus the image bytes (in memory) or, for a dataset directory,
         info.json and the name and size of every data/video file."""
+        if self.parts_fingerprint is not None:
+            return self.parts_fingerprint
         h = hashlib.blake2b(digest_size=12)
         if self.images is not None:
             for k in sorted(self.images):
@@ -111,6 +114,34 @@ class TrainingFrames:
             h.update(np.ascontiguousarray(arr).data)
         h.update("\x00".join(self.episode_task).encode())
         return h.hexdigest()
+
+
+def concat_frames(parts: list[TrainingFrames]) -> TrainingFrames:
+    """The frames of several sources, one after the other (episodes keep their order).
+
+    The result holds no images (each source's frozen features are cached separately and
+    concatenated the same way); its fingerprint hashes the parts' fingerprints in order."""
+    if not parts:
+        raise ValueError("no training sources given")
+    hw = parts[0].image_hw
+    for q in parts[1:]:
+        if q.image_hw != hw or q.state.shape[1] != parts[0].state.shape[1] or q.action.shape[1] != parts[0].action.shape[1]:
+            raise ValueError(f"training sources disagree: images {hw} vs {q.image_hw}, state/action dims "
+                             f"{parts[0].state.shape[1]}/{parts[0].action.shape[1]} vs {q.state.shape[1]}/{q.action.shape[1]}")
+    offsets = np.cumsum([0] + [q.num_frames for q in parts])
+    h = hashlib.blake2b(digest_size=12)
+    for q in parts:
+        h.update(q.fingerprint().encode() + b";")
+    return TrainingFrames(
+        images=None,
+        state=np.concatenate([q.state for q in parts]),
+        action=np.concatenate([q.action for q in parts]),
+        episode_from=np.concatenate([q.episode_from + o for q, o in zip(parts, offsets)]),
+        episode_to=np.concatenate([q.episode_to + o for q, o in zip(parts, offsets)]),
+        episode_task=[t for q in parts for t in q.episode_task],
+        image_hw=hw,
+        parts_fingerprint=h.hexdigest(),
+    )
 
 
 def load_training_frames(source: Any, image_keys: tuple[str, ...], progress: bool = True) -> TrainingFrames:

@@ -27,7 +27,7 @@ import torch
 from tqdm import tqdm
 
 from corevla.policy.minivla.configuration import MiniVLAConfig, TrainConfig
-from corevla.policy.minivla.data import TrainingFrames, load_training_frames
+from corevla.policy.minivla.data import TrainingFrames, concat_frames, load_training_frames
 from corevla.policy.minivla.encoders import colour_channels
 from corevla.policy.minivla.modeling import MiniVLA, sample_flow_time
 from corevla.policy.minivla.normalization import Normalizer
@@ -116,9 +116,17 @@ def colour_cache(
                             "colour cells", np.uint8, vis.colour_dim, vis.colour_cells_u8)
 
 
-def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) -> dict:
+def _joined(caches: list):
+    """One per-frame cache array from each source's (the single one as is, no copy)."""
+    if caches[0] is None:
+        return None
+    return caches[0] if len(caches) == 1 else np.concatenate(caches)
+
+
+def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig, total: int | None = None) -> dict:
     """Per-frame heatmap targets from an object-masks file: the episode of every frame,
-    the masks [E, n_cam, slots, S*S] and which (frame, camera, slot) are labelled."""
+    the masks [E, n_cam, slots, S*S] and which (frame, camera, slot) are labelled.
+    ``total`` > frames.num_frames: further (other sources') frames follow, unlabelled."""
     d = np.load(path)
     e = len(frames.episode_from)
     if d["masks"].shape[0] != e or list(d["cameras"]) != list(mcfg.image_keys):
@@ -136,6 +144,10 @@ def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) 
     offset = np.arange(frames.num_frames) - frames.episode_from[ep]
     until = d["until"] if d["until"].ndim == 3 else d["until"][:, :, None]  # [E, n_cam(, slots)]
     labelled = d["valid"][ep] & (offset[:, None, None] < until[ep])
+    extra = (total or frames.num_frames) - frames.num_frames
+    if extra > 0:
+        ep = np.concatenate([ep, np.zeros(extra, dtype=ep.dtype)])
+        labelled = np.concatenate([labelled, np.zeros((extra, *labelled.shape[1:]), dtype=bool)])
     return dict(episode=torch.from_numpy(ep), labelled=torch.from_numpy(labelled),
                 masks=torch.from_numpy(d["masks"].reshape(e, *d["masks"].shape[1:3], -1)))
 
@@ -181,14 +193,16 @@ def train(
     """Train minivla on ``data`` into the checkpoint directory ``out``.
 
     data: a LeRobot v3 dataset directory, a ``LoadedDataset`` or a dict of arrays (see
-    data.py). steps: total optimiser steps (overrides config.steps). stop_after: stop this
+    data.py), or a list of them (e.g. demonstrations + takeover episodes), trained on as
+    one set. steps: total optimiser steps (overrides config.steps). stop_after: stop this
     invocation once the global step reaches it (time-sliced training; rerun to continue).
     resume: continue from ``out`` if it holds a checkpoint (default), else start over.
     init_from: a fresh run starts from this checkpoint's tensors where names and shapes
     match (e.g. after adding a head); ignored when resuming.
     object_masks: masks of the instructed cubes and goals (envs/langswitch/object_masks.py);
     adds a cross-entropy between them and the instruction keypoints' heatmaps, weight
-    ``keypoint_mask_weight`` (training-only supervision; inference never sees them).
+    ``keypoint_mask_weight`` (training-only supervision; inference never sees them). With
+    several sources the masks label the first; the other frames are unlabelled.
     Returns a summary: step, steps, losses [(step, loss)], seconds, paths.
     """
     cfg = config or TrainConfig()
@@ -200,7 +214,9 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
 
-    frames = load_training_frames(data, tuple(mcfg.image_keys), progress=progress)
+    sources = list(data) if isinstance(data, (list, tuple)) else [data]
+    parts = [load_training_frames(d, tuple(mcfg.image_keys), progress=progress) for d in sources]
+    frames = parts[0] if len(parts) == 1 else concat_frames(parts)
     for k in mcfg.image_keys:
         if tuple(frames.image_hw[k]) != tuple(mcfg.image_size):
             raise ValueError(
@@ -223,8 +239,8 @@ def train(
     # ---- frozen features (cached) and training targets
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
     norm = Normalizer.fit(frames.state, frames.action, chunk_idx, mcfg.relative_dims)
-    vis_feats = vision_feature_cache(frames, mcfg, out / "cache", cfg.feature_batch, progress, fingerprint)
-    col_cells = colour_cache(frames, mcfg, out / "cache", 256, progress, fingerprint)
+    vis_feats = _joined([vision_feature_cache(q, mcfg, out / "cache", cfg.feature_batch, progress) for q in parts])
+    col_cells = _joined([colour_cache(q, mcfg, out / "cache", 256, progress) for q in parts])
     vision_dim = vis_feats.shape[-1] + (0 if col_cells is None else col_cells.shape[-1])
     _, text_enc = encoders_for(mcfg)
     tasks, task_id = frames.frame_tasks()
@@ -238,7 +254,7 @@ def train(
         sg = frames.subgoal_deltas(tuple(mcfg.subgoal_horizons))
         subgoal = torch.from_numpy((sg - sg.mean(0)) / np.maximum(sg.std(0), 1e-3))
 
-    masks = None if object_masks is None else keypoint_mask_targets(object_masks, frames, mcfg)
+    masks = None if object_masks is None else keypoint_mask_targets(object_masks, parts[0], mcfg, frames.num_frames)
 
     # ---- model, optimiser, random stream
     model = MiniVLA(mcfg, vision_dim, seed=cfg.seed)
@@ -354,7 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train minivla (pi0-style VLA with a flow-matching action expert) on CPU. "
         "Rerunning the same command resumes from the checkpoint in --out.",
     )
-    ap.add_argument("--data", required=True, help="LeRobot v3 dataset directory (corevla data langswitch --out)")
+    ap.add_argument("--data", required=True, nargs="+",
+                    help="LeRobot v3 dataset directory (corevla data langswitch --out); several are trained on as one set")
     ap.add_argument("--out", required=True, help="checkpoint directory (model.safetensors, train_state.pt, cache/)")
     ap.add_argument("--steps", type=int, default=d.steps, help=f"total optimiser steps (default {d.steps})")
     ap.add_argument("--batch-size", type=int, default=d.batch_size)
@@ -394,7 +411,8 @@ def main(argv: list[str] | None = None) -> int:
         ckpt_every=args.ckpt_every, threads=args.threads, model=model, keypoint_mask_weight=args.keypoint_mask_weight,
     )
     try:
-        res = train(args.data, args.out, config=cfg, stop_after=args.stop_after, resume=not args.no_resume,
+        data = args.data[0] if len(args.data) == 1 else args.data
+        res = train(data, args.out, config=cfg, stop_after=args.stop_after, resume=not args.no_resume,
                     progress=not args.no_progress, init_from=args.init_from, object_masks=args.object_masks)
     except (ValueError, FileNotFoundError) as e:
         print(f"corevla train: error: {e}", file=sys.stderr)
