@@ -114,7 +114,6 @@ def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None
         planner=Planner(env),
         writer=DatasetWriter(root, langswitch_features(camera_size, camera_size), 20, "xarm6"),
         policy=policy,
-        policy_name=takeover_policy,
         max_query=max_query,
     )
 

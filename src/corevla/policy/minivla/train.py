@@ -239,8 +239,10 @@ def train(
     # ---- frozen features (cached) and training targets
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
     norm = Normalizer.fit(frames.state, frames.action, chunk_idx, mcfg.relative_dims)
-    vis_feats = _joined([vision_feature_cache(q, mcfg, out / "cache", cfg.feature_batch, progress) for q in parts])
-    col_cells = _joined([colour_cache(q, mcfg, out / "cache", 256, progress) for q in parts])
+    part_fp = [fingerprint] if len(parts) == 1 else [q.fingerprint() for q in parts]
+    vis_feats = _joined([vision_feature_cache(q, mcfg, out / "cache", cfg.feature_batch, progress, f)
+                         for q, f in zip(parts, part_fp)])
+    col_cells = _joined([colour_cache(q, mcfg, out / "cache", 256, progress, f) for q, f in zip(parts, part_fp)])
     vision_dim = vis_feats.shape[-1] + (0 if col_cells is None else col_cells.shape[-1])
     _, text_enc = encoders_for(mcfg)
     tasks, task_id = frames.frame_tasks()
