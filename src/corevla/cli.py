@@ -117,7 +117,7 @@ def cmd_data(a: argparse.Namespace) -> int:
 
     if a.bench != "langswitch":
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
-    if a.object_masks and a.takeover_policy:
+    if a.object_masks and a.takeover_policy:  # record_object_masks refuses them too; fail before recording
         raise SystemExit("--object-masks labels the scene as reset from each seed; takeover episodes start from "
                          "wherever the policy left it, so they get none (drop --object-masks)")
     counts = record_dataset(

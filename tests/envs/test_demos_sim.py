@@ -67,6 +67,7 @@ def test_takeover_episodes_start_where_the_policy_left_the_robot(tmp_path):
     from corevla.data.schema import SOURCES_PATH
     from corevla.envs.langswitch.demos import record_dataset, takeover_query
     from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.object_masks import record_object_masks
     from corevla.policy.minivla import MiniVLAPolicy
     from corevla.policy.minivla.weights import save_weights
 
@@ -89,5 +90,7 @@ def test_takeover_episodes_start_where_the_policy_left_the_robot(tmp_path):
     first = ds.frames["observation.state"][0]
     assert np.abs(first[:6] - home[:6]).max() > 1e-3  # the policy moved the arm before the takeover
     assert ds.num_frames > 20
+    with pytest.raises(ValueError, match="takeover episodes"):
+        record_object_masks(out, tmp_path / "masks.npz", progress=False)
     with pytest.raises(ValueError, match="takeover_max_query"):
         record_dataset(out, 1, skills=["push"], takeover_policy=str(ckpt), takeover_max_query=0)

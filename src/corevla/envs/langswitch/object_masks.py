@@ -63,6 +63,11 @@ def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, pr
     by_episode = {int(r["episode_index"]): r["extra"] for r in map(json.loads, src_file.read_text().splitlines())}
     ds = load_dataset(root, keys=["action"], progress=False)
     sources = [by_episode[int(i)] for i in ds.episode_index]
+    taken = [int(i) for i, src in zip(ds.episode_index, sources) if "takeover_query" in src]
+    if taken:
+        more = " ..." if len(taken) > 5 else ""
+        raise ValueError(f"{root}: episodes {taken[:5]}{more} are takeover episodes; they start wherever the policy "
+                         "left the scene, not from the seed's reset scene that the masks label, so they get no masks")
     size = int(ds.info["features"]["observation.images.base"]["shape"][0])
     env = LangSwitchEnv(camera_size=size)
     n = len(sources)

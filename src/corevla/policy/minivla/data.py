@@ -116,11 +116,12 @@ class TrainingFrames:
         return h.hexdigest()
 
 
-def concat_frames(parts: list[TrainingFrames]) -> TrainingFrames:
+def concat_frames(parts: list[TrainingFrames], fingerprints: list[str] | None = None) -> TrainingFrames:
     """The frames of several sources, one after the other (episodes keep their order).
 
     The result holds no images (each source's frozen features are cached separately and
-    concatenated the same way); its fingerprint hashes the parts' fingerprints in order."""
+    concatenated the same way); its fingerprint hashes the parts' fingerprints in order
+    (pass ``fingerprints`` when they are already computed)."""
     if not parts:
         raise ValueError("no training sources given")
     hw = parts[0].image_hw
@@ -130,8 +131,8 @@ def concat_frames(parts: list[TrainingFrames]) -> TrainingFrames:
                              f"{parts[0].state.shape[1]}/{parts[0].action.shape[1]} vs {q.state.shape[1]}/{q.action.shape[1]}")
     offsets = np.cumsum([0] + [q.num_frames for q in parts])
     h = hashlib.blake2b(digest_size=12)
-    for q in parts:
-        h.update(q.fingerprint().encode() + b";")
+    for f in fingerprints or [q.fingerprint() for q in parts]:
+        h.update(f.encode() + b";")
     return TrainingFrames(
         images=None,
         state=np.concatenate([q.state for q in parts]),

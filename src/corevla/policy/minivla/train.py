@@ -216,7 +216,8 @@ def train(
 
     sources = list(data) if isinstance(data, (list, tuple)) else [data]
     parts = [load_training_frames(d, tuple(mcfg.image_keys), progress=progress) for d in sources]
-    frames = parts[0] if len(parts) == 1 else concat_frames(parts)
+    part_fp = [q.fingerprint() for q in parts]  # each source's, for its feature caches
+    frames = parts[0] if len(parts) == 1 else concat_frames(parts, part_fp)
     for k in mcfg.image_keys:
         if tuple(frames.image_hw[k]) != tuple(mcfg.image_size):
             raise ValueError(
@@ -228,7 +229,7 @@ def train(
             f"data has state dim {frames.state.shape[1]} and action dim {frames.action.shape[1]}, the model "
             f"expects {mcfg.state_dim} and {mcfg.action_dim}"
         )
-    fingerprint = frames.fingerprint()
+    fingerprint = part_fp[0] if len(parts) == 1 else frames.fingerprint()
 
     state_path, weights_file = out / TRAIN_STATE_FILE, out / WEIGHTS_FILE
     resumed = None
@@ -239,7 +240,6 @@ def train(
     # ---- frozen features (cached) and training targets
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
     norm = Normalizer.fit(frames.state, frames.action, chunk_idx, mcfg.relative_dims)
-    part_fp = [fingerprint] if len(parts) == 1 else [q.fingerprint() for q in parts]
     vis_feats = _joined([vision_feature_cache(q, mcfg, out / "cache", cfg.feature_batch, progress, f)
                          for q, f in zip(parts, part_fp)])
     col_cells = _joined([colour_cache(q, mcfg, out / "cache", 256, progress, f) for q, f in zip(parts, part_fp)])
