@@ -117,18 +117,20 @@ def cmd_data(a: argparse.Namespace) -> int:
 
     if a.bench != "langswitch":
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
-    if a.object_masks and a.takeover_policy:  # record_object_masks refuses them too; fail before recording
-        raise SystemExit("--object-masks labels the scene as reset from each seed; takeover episodes start from "
-                         "wherever the policy left it, so they get none (drop --object-masks)")
     counts = record_dataset(
         Path(a.out), a.episodes_per_skill, _csv(a.skills), workers=a.workers, seed_start=a.seed_start,
         camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries,
+        object_masks=a.object_masks,
     )
     print(f"clean episodes per skill: {counts}; dataset at {a.out}")
     if a.object_masks:
-        from corevla.envs.langswitch.object_masks import MASKS_FILE, record_object_masks
+        from corevla.envs.langswitch.object_masks import write_object_masks
 
-        print(f"object masks (minivla keypoint labels): {record_object_masks(Path(a.out), Path(a.out) / MASKS_FILE)}")
+        try:
+            path = write_object_masks(Path(a.out))
+        except ValueError as e:  # takeover episodes recorded earlier without live masks
+            raise SystemExit(f"corevla data: {e} (record takeover episodes with --object-masks from the start)")
+        print(f"object masks (minivla keypoint labels): {path}")
     return 0
 
 
@@ -231,7 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--seed-start", type=int, default=100_000)
     r.add_argument("--camera-size", type=int, default=128)
     r.add_argument("--object-masks", action="store_true",
-                   help="also write DIR/object_masks.npz, the instructed objects' masks for `corevla train --object-masks`")
+                   help="also record the instructed objects' per-frame masks and write DIR/object_masks.npz for "
+                        "`corevla train --object-masks` (on a finished clean dataset recorded without them: from "
+                        "each seed's reset scene)")
     r.add_argument("--takeover-policy", default=None,
                    help="record takeover episodes: this policy runs first, then the expert takes over (DAgger-style); "
                         "use a --seed-start disjoint from the clean demonstrations'")

@@ -6,6 +6,15 @@ import pytest
 pytestmark = pytest.mark.sim
 
 
+def _mean_rgb(img, mask):
+    """The mask-weighted mean colour of an image (as fractions of R+G+B)."""
+    import cv2
+
+    small = cv2.resize(img, mask.shape[::-1], interpolation=cv2.INTER_AREA).astype(float)
+    rgb = (small * mask[..., None].astype(float)).sum((0, 1))
+    return rgb / rgb.sum()
+
+
 def test_record_validate_load_and_resume(tmp_path):
     from corevla.data import load_dataset, validate
     from corevla.envs.langswitch.demos import record_dataset
@@ -29,8 +38,6 @@ def test_record_validate_load_and_resume(tmp_path):
 
 def test_object_masks_mark_the_named_cube(tmp_path):
     """The keypoint labels: the named cube's first-frame mask lies on pixels of its colour."""
-    import cv2
-
     from corevla.cli import main
     from corevla.data import load_dataset
     from corevla.envs.langswitch.demos import record_dataset
@@ -50,24 +57,24 @@ def test_object_masks_mark_the_named_cube(tmp_path):
     grasp = first_grasp(ds.frames["action"][:, 6])
     n = ds.num_frames
     assert grasp is not None and d["until"][0].tolist() == [[grasp, n, n], [1, 1, 1]]
-    img = cv2.resize(ds.frames["observation.images.base"][0], (32, 32), interpolation=cv2.INTER_AREA).astype(float)
-    m = d["masks"][0, 0, 0]
-    mean_rgb = (img * m[..., None]).sum((0, 1))
-    want = np.array(COLORS[parse(ds.episode_task[0]).color])
-    assert np.argmax(mean_rgb) == np.argmax(want)  # the dominant channel of the named colour
-    assert np.linalg.norm(mean_rgb / mean_rgb.sum() - want / want.sum()) < 0.25
+    rgb = _mean_rgb(ds.frames["observation.images.base"][0], d["masks"][0, 0, 0])
+    want = np.array(COLORS[parse(ds.episode_task[0]).color], float)
+    assert np.argmax(rgb) == np.argmax(want)  # the dominant channel of the named colour
+    assert np.linalg.norm(rgb - want / want.sum()) < 0.25
 
 
 def test_takeover_episodes_start_where_the_policy_left_the_robot(tmp_path):
     """DAgger-style takeover: the (real, untrained) minivla runs first, then the expert
-    takes over from that state; only the expert's frames are recorded."""
+    takes over from that state; only the expert's frames are recorded, with the named
+    cube's live per-frame masks."""
     import json
 
     from corevla.data import load_dataset
     from corevla.data.schema import SOURCES_PATH
     from corevla.envs.langswitch.demos import record_dataset, takeover_query
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.envs.langswitch.object_masks import record_object_masks
+    from corevla.envs.langswitch.instructions import COLORS, parse
+    from corevla.envs.langswitch.object_masks import part_path, record_object_masks, write_object_masks
     from corevla.policy.minivla import MiniVLAPolicy
     from corevla.policy.minivla.weights import save_weights
 
@@ -76,7 +83,8 @@ def test_takeover_episodes_start_where_the_policy_left_the_robot(tmp_path):
     save_weights(ckpt, pol.model, pol.normalizer, pol.cfg, {"step": 0})
     out = tmp_path / "takeover"
     seed = 300_000
-    assert record_dataset(out, 1, skills=["push"], seed_start=seed, takeover_policy=str(ckpt), takeover_max_query=2) == {"push": 1}
+    assert record_dataset(out, 1, skills=["push"], seed_start=seed, takeover_policy=str(ckpt), takeover_max_query=2,
+                          object_masks=True) == {"push": 1}
     src = [json.loads(line) for line in (out / SOURCES_PATH).read_text().splitlines()]
     kept = src[0]["extra"]
     assert kept["takeover_query"] == takeover_query(kept["seed"], 2) and kept["takeover_policy"].startswith("minivla@")
@@ -90,6 +98,28 @@ def test_takeover_episodes_start_where_the_policy_left_the_robot(tmp_path):
     first = ds.frames["observation.state"][0]
     assert np.abs(first[:6] - home[:6]).max() > 1e-3  # the policy moved the arm before the takeover
     assert ds.num_frames > 20
+    # live masks: every frame, both cameras, on pixels of the named colour
+    m = np.load(write_object_masks(out))
+    assert str(m["format"]) == "frames" and m["index"].shape == (ds.num_frames, 2, 3)
+    assert m["episode_length"].tolist() == [ds.num_frames]
+    cube = m["index"][:, :, 0]
+    assert (cube[:, 0] >= 0).mean() > 0.8  # the static camera sees the cube nearly throughout
+    assert (cube[:, 1] >= 0).sum() > 10  # the wrist camera during the approach, not only at frame 0
+    assert not (m["index"][:, :, 1:] >= 0).any()  # push names one object
+    want = np.array(COLORS[parse(ds.episode_task[0]).color], float)
+    for cam, key in enumerate(("base", "wrist")):
+        seen = np.nonzero(cube[:, cam] >= 0)[0]
+        f = int(seen[len(seen) // 2])
+        img = ds.frames[f"observation.images.{key}"][f]
+        # at 32x32 the cube's cells mix with the table: the mask's colour departs from the
+        # image's mean colour toward the named colour
+        towards = _mean_rgb(img, m["maps"][cube[f, cam]]) - _mean_rgb(img, np.ones((32, 32)))
+        named = want / want.sum() - 1 / 3
+        assert towards @ named / (np.linalg.norm(towards) * np.linalg.norm(named)) > 0.5, (key, f, towards)
+    # without live masks, a takeover episode gets none (the reset scene is not its scene)
+    part_path(out, "push", kept["seed"]).unlink()
+    with pytest.raises(ValueError, match="takeover episodes"):
+        write_object_masks(out)
     with pytest.raises(ValueError, match="takeover episodes"):
         record_object_masks(out, tmp_path / "masks.npz", progress=False)
     with pytest.raises(ValueError, match="takeover_max_query"):

@@ -313,6 +313,19 @@ def test_several_sources_train_as_their_concatenation(frames, tmp_path):
     ref = train(frames, tmp_path / "one", config=cfg, progress=False)
     two = train([a, b], tmp_path / "two", config=cfg, progress=False)
     np.testing.assert_allclose([v for _, v in two["losses"]], [v for _, v in ref["losses"]], rtol=1e-3)
+    # live per-frame masks label the second source only: its keypoints get the extra loss
+    fb = load_training_frames(b, keys)
+    lengths = fb.episode_to - fb.episode_from
+    index = np.full((fb.num_frames, 2, 3), -1, np.int32)
+    index[:, 0, 0] = np.arange(fb.num_frames)
+    maps = np.full((fb.num_frames, 32, 32), 1 / 1024, np.float16)
+    np.savez(tmp_path / "b_masks.npz", format="frames", maps=maps, index=index, episode_length=lengths,
+             episode_index=np.arange(len(lengths)), cameras=np.array(keys))
+    masked = train([a, b], tmp_path / "masked", config=cfg, progress=False, object_masks=[None, tmp_path / "b_masks.npz"])
+    extra = np.array([v for _, v in masked["losses"]]) - np.array([v for _, v in two["losses"]])
+    assert np.all(np.isfinite(extra)) and extra.max() > 0.1 * cfg.keypoint_mask_weight  # a flat target: CE >= log 1024
+    with pytest.raises(ValueError, match="object-mask files for 2 data sources"):
+        train([a, b], tmp_path / "bad", config=cfg, progress=False, object_masks=[None, None, None])
     small = _split(make_frames(1, episodes=2), slice(0, 12))
     small["state"] = small["state"][:, :6]
     with pytest.raises(ValueError, match="disagree"):
@@ -519,7 +532,7 @@ def test_keypoint_mask_loss_rewards_heatmaps_on_the_labelled_cube(tmp_path):
 
     from corevla.policy.minivla.configuration import MiniVLAConfig
     from corevla.policy.minivla.data import load_training_frames
-    from corevla.policy.minivla.train import keypoint_mask_loss, keypoint_mask_targets
+    from corevla.policy.minivla.train import join_mask_targets, keypoint_mask_loss, keypoint_mask_targets
 
     n = 6  # two episodes of 3 frames
     d = {"images": {k: np.zeros((n, 128, 128, 3), np.uint8) for k in ("base", "wrist")},
@@ -533,8 +546,9 @@ def test_keypoint_mask_loss_rewards_heatmaps_on_the_labelled_cube(tmp_path):
     np.savez(tmp_path / "m.npz", masks=masks, valid=valid, until=np.array([[2, 1], [3, 1]]),
              cameras=np.array(["base", "wrist"]), episode_index=np.array([0, 1]))
     t = keypoint_mask_targets(tmp_path / "m.npz", frames, MiniVLAConfig())
-    assert t["labelled"][:, 0, 0].tolist() == [True, True, False, True, True, True]  # base: until 2 / 3
-    assert t["labelled"][:, 1, 0].tolist() == [True, False, False, True, False, False]  # wrist: frame 0
+    assert (t["index"][:, 0, 0] >= 0).tolist() == [True, True, False, True, True, True]  # base: until 2 / 3
+    assert (t["index"][:, 1, 0] >= 0).tolist() == [True, False, False, True, False, False]  # wrist: frame 0
+    assert not (t["index"][:, :, 1:] >= 0).any()
     on, off = torch.zeros(n, 2, 8, 32, 32), torch.zeros(n, 2, 8, 32, 32)
     on[:, :, 0, 5, 7] = 20.0
     off[:, :, 0, 20, 20] = 20.0
@@ -543,9 +557,44 @@ def test_keypoint_mask_loss_rewards_heatmaps_on_the_labelled_cube(tmp_path):
     off[2, :, 0] = 0.0  # an unlabelled frame does not count
     sub = torch.tensor([0, 1, 3, 4, 5])
     assert torch.isclose(keypoint_mask_loss(off, t, idx), keypoint_mask_loss(off[sub], t, sub))
-    # frames of further sources (takeover episodes) follow unlabelled
-    longer = keypoint_mask_targets(tmp_path / "m.npz", frames, MiniVLAConfig(), total=n + 4)
-    assert longer["labelled"].shape[0] == n + 4 and not longer["labelled"][n:].any()
-    assert torch.equal(longer["labelled"][:n], t["labelled"])
+    # the per-frame ("live") format: a map of its own for every labelled frame
+    index = np.full((n, 2, 3), -1, np.int32)
+    maps = np.zeros((n, 32, 32), np.float16)
+    for i in range(n):
+        index[i, 1, 0] = i  # the wrist camera, every frame, the cube moving right
+        maps[i, 5, 7 + i] = 1.0
+    np.savez(tmp_path / "f.npz", format="frames", maps=maps, index=index, episode_index=np.array([0, 1]),
+             episode_length=np.array([3, 3]), cameras=np.array(["base", "wrist"]))
+    f = keypoint_mask_targets(tmp_path / "f.npz", frames, MiniVLAConfig())
+    moving = torch.zeros(n, 2, 8, 32, 32)
+    for i in range(n):
+        moving[i, 1, 0, 5, 7 + i] = 20.0
+    assert keypoint_mask_loss(moving, f, idx) < 0.01 < 10.0 < keypoint_mask_loss(on, f, idx)
+    # several sources: rows are offset, an unlabelled source gets none
+    j = join_mask_targets([t, None, f], [n, 4, n], 3, 2)
+    assert j["index"].shape == (2 * n + 4, 2, 3) and not (j["index"][n : n + 4] >= 0).any()
+    assert torch.equal(j["index"][:n], t["index"])
+    last = torch.arange(n + 4, 2 * n + 4)
+    assert torch.isclose(keypoint_mask_loss(on, j, idx), keypoint_mask_loss(on, t, idx))
+    assert torch.isclose(keypoint_mask_loss(moving, j, last), keypoint_mask_loss(moving, f, idx))
+    np.savez(tmp_path / "short.npz", format="frames", maps=maps, index=index, episode_index=np.array([0, 1]),
+             episode_length=np.array([3, 2]), cameras=np.array(["base", "wrist"]))
+    with pytest.raises(ValueError, match="episode lengths"):
+        keypoint_mask_targets(tmp_path / "short.npz", frames, MiniVLAConfig())
     with pytest.raises(ValueError, match="keypoint_heads"):
         keypoint_mask_targets(tmp_path / "m.npz", frames, MiniVLAConfig(keypoint_heads=2))
+
+
+def test_object_mask_files_per_source(tmp_path):
+    """`corevla train --object-masks`: one file, one per source ('-' none) or 'auto'."""
+    from corevla.policy.minivla.train import _mask_files
+
+    a, b = tmp_path / "demos", tmp_path / "takeover"
+    a.mkdir()
+    b.mkdir()
+    with pytest.raises(ValueError, match="no object_masks.npz"):
+        _mask_files(["auto"], [str(a), str(b)])
+    (b / "object_masks.npz").write_bytes(b"")
+    assert _mask_files(["auto"], [str(a), str(b)]) == [None, str(b / "object_masks.npz")]
+    assert _mask_files(["m.npz", "-"], [str(a), str(b)]) == ["m.npz", None]
+    assert _mask_files(None, [str(a)]) is None

@@ -22,11 +22,15 @@ import json
 import multiprocessing as mp
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from corevla.envs.langswitch.instructions import SKILLS
+
+if TYPE_CHECKING:
+    from corevla.envs.langswitch.object_masks import FrameMasks
 
 SEED_START = 100_000  # disjoint from the test band (0-400) and the bank seeds (0-500)
 EPISODE_ID_STRIDE = 1_000_000
@@ -44,15 +48,17 @@ def takeover_query(seed: int, max_query: int) -> int:
 
 
 def record_episode(
-    env, planner, skill: str, seed: int, cap: int = CAP, policy=None, max_query: int = 0
-) -> tuple[dict | None, str, str]:
+    env, planner, skill: str, seed: int, cap: int = CAP, policy=None, max_query: int = 0, masks: bool = False
+) -> tuple[dict | None, str, str, FrameMasks | None]:
     """Roll the expert out with rendering at every control step.
 
     With ``policy``, the policy first runs for ``takeover_query(seed, max_query)`` queries
-    (not recorded), then the expert takes over from that state. Returns (frames or None
-    when rejected, instruction text, reason).
+    (not recorded), then the expert takes over from that state. ``masks``: also the named
+    objects' per-frame masks (object_masks.py). Returns (frames or None when rejected,
+    instruction text, reason, masks or None).
     """
     from corevla.envs.langswitch.expert import ScriptedExpert
+    from corevla.envs.langswitch.object_masks import FrameMasks
     from corevla.envs.langswitch.pairs import draw_instructions
 
     ins = draw_instructions(seed, skill)[0]
@@ -64,11 +70,14 @@ def record_episode(
         ctrl.start(env, ins, seed)
         for _ in range(takeover_query(seed, max_query) * ctrl.n_exec):
             if env.step(ctrl.act()):
-                return None, ins.text, "the policy succeeded before the takeover"
+                return None, ins.text, "the policy succeeded before the takeover", None
     expert = ScriptedExpert(env, ins, planner, attempts=1)
+    fm = FrameMasks(ins) if masks else None
     base, wrist, state, action = [], [], [], []
     for _ in range(cap):
-        obs = env.observe()
+        obs = env.observe(with_frames=masks)
+        if fm is not None:
+            fm.add(obs)
         a = next(expert)
         base.append(obs.images["base"])
         wrist.append(obs.images["wrist"])
@@ -77,25 +86,26 @@ def record_episode(
         if env.step(a):
             break
         if expert.failures:
-            return None, ins.text, "expert failure: " + "; ".join(expert.failures)
+            return None, ins.text, "expert failure: " + "; ".join(expert.failures), None
     else:
-        return None, ins.text, f"no success within {cap} steps"
+        return None, ins.text, f"no success within {cap} steps", None
     if expert.failures:
-        return None, ins.text, "expert failure: " + "; ".join(expert.failures)
+        return None, ins.text, "expert failure: " + "; ".join(expert.failures), None
     frames = {
         "observation.images.base": np.stack(base),
         "observation.images.wrist": np.stack(wrist),
         "observation.state": np.stack(state).astype(np.float32),
         "action": np.stack(action).astype(np.float32),
     }
-    return frames, ins.text, ""
+    return frames, ins.text, "", fm
 
 
 # ---------------------------------------------------------------- workers
 _W: dict = {}
 
 
-def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0) -> None:
+def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0,
+                 masks: bool = False) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -115,15 +125,22 @@ def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None
         writer=DatasetWriter(root, langswitch_features(camera_size, camera_size), 20, "xarm6"),
         policy=policy,
         max_query=max_query,
+        root=Path(root),
+        masks=masks,
     )
 
 
 def _work(job: tuple[str, int]) -> tuple[str, int, bool, str, int]:
     skill, seed = job
     pol = _W["policy"]
-    frames, text, reason = record_episode(_W["env"], _W["planner"], skill, seed, policy=pol, max_query=_W["max_query"])
+    frames, text, reason, fm = record_episode(_W["env"], _W["planner"], skill, seed, policy=pol,
+                                              max_query=_W["max_query"], masks=_W["masks"])
     if frames is None:
         return skill, seed, False, reason, 0
+    if fm is not None:  # before the episode: an episode is never without its masks
+        from corevla.envs.langswitch.object_masks import part_path
+
+        fm.save(part_path(_W["root"], skill, seed))
     extra = dict(skill=skill, seed=seed)
     if pol is not None:
         extra.update(takeover_policy=pol.metadata.name, takeover_query=takeover_query(seed, _W["max_query"]))
@@ -141,11 +158,15 @@ def record_dataset(
     consolidate: bool = True,
     takeover_policy: str | None = None,
     takeover_max_query: int = 30,
+    object_masks: bool = False,
 ) -> dict:
     """Record (or resume recording) demonstrations into ``out``; returns counts per skill.
 
     takeover_policy: record takeover episodes instead (see the module docstring): the
-    policy (a name or checkpoint path) runs 1..``takeover_max_query`` queries first."""
+    policy (a name or checkpoint path) runs 1..``takeover_max_query`` queries first.
+    object_masks: also record the named objects' per-frame masks of every new episode
+    (``object_masks.FrameMasks``; joined into ``DIR/object_masks.npz`` by
+    ``object_masks.write_object_masks``)."""
     if takeover_policy is not None and takeover_max_query < 1:
         raise ValueError(f"takeover_max_query must be >= 1, got {takeover_max_query}")
     from corevla.data import DatasetWriter, langswitch_features
@@ -191,7 +212,7 @@ def record_dataset(
     bar = tqdm(total=episodes_per_skill * len(skills), desc="demos", unit="ep", dynamic_ncols=True)
     jobs = plan_round()
     ctx = mp.get_context("spawn")
-    init = (str(out), camera_size, takeover_policy, takeover_max_query)
+    init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks)
     pool = ctx.Pool(workers, initializer=_init_worker, initargs=init) if workers > 1 else None
     if pool is None:
         _init_worker(*init)

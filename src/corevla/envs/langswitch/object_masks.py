@@ -1,27 +1,38 @@
-"""Where the instructed cubes are in a demonstration's first frames (training-only labels).
+"""Where the instructed cubes are in a demonstration's frames (training-only labels).
 
 minivla's instruction keypoints (policy/minivla/modeling.py, ``Keypoints``) learn to find
 the cube an instruction names. Their only signal through the flow-matching loss is weak,
-so training can add a direct one: for every demonstration, the simulator's instance
-segmentation of the named cubes at frame 0 (the episode is reset from its recorded seed),
-area-pooled to the keypoint heatmap grid. The policy never sees these at inference.
+so training can add a direct one: the simulator's instance segmentation of the named
+objects, area-pooled to the keypoint heatmap grid. The policy never sees these at
+inference.
 
 Slots per episode: 0 = the manipulated cube (the top cube of a stack); 1 = the goal
 marker (pick) or bin (place), or the first base cube of a stack; 2 = the second base
-cube of a stack (empty otherwise). A mask holds while its object is still where it was
-at frame 0 in that camera. In the static base camera: the manipulated cube until the
-gripper first changes (the first grasp) or, for push and pull (gripper closed
-throughout), 40 % of the episode; markers, bins and base cubes never move (clean
-demonstrations), so the whole episode. The wrist camera moves with the arm: frame 0.
+cube of a stack (empty otherwise). A map is labelled where at least a quarter of a
+heatmap cell of its object is visible.
 
-File (``np.savez``): ``masks`` [E, n_cam, 3, S, S] float32 (each valid map sums to 1),
-``valid`` [E, n_cam, 3] bool, ``until`` [E, n_cam, 3] int (frames 0 .. until-1 are
-labelled), ``episode_index`` [E], ``cameras``.
+Two ways to get them, one file ``DIR/object_masks.npz`` either way:
+
+- **Live, per frame** (``FrameMasks``, recorded with every episode by ``corevla data
+  langswitch --object-masks``): every recorded frame of both cameras, the wrist camera
+  during the approach included, and takeover episodes too (the masks are of the scene as
+  it is). File: ``format`` = "frames", ``maps`` [M, S, S] float16 (each sums to 1),
+  ``index`` [N, n_cam, 3] int32 (row of ``maps``, -1 = unlabelled), ``episode_index``
+  [E], ``episode_length`` [E], ``cameras``.
+- **From each seed's reset scene** (``record_object_masks``, for a finished clean dataset
+  recorded without them): frame 0 rendered again; a mask holds while its object is still
+  where it was at frame 0. In the static base camera: the manipulated cube until the
+  gripper first changes (the first grasp) or, for push and pull (gripper closed
+  throughout), 40 % of the episode; markers, bins and base cubes never move (clean
+  demonstrations), so the whole episode. The wrist camera moves with the arm: frame 0.
+  File: ``masks`` [E, n_cam, 3, S, S] float32, ``valid`` [E, n_cam, 3] bool, ``until``
+  [E, n_cam, 3] int (frames 0 .. until-1 are labelled), ``episode_index`` [E], ``cameras``.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +40,10 @@ from tqdm import tqdm
 
 CAMERAS = ("base", "wrist")
 MASKS_FILE = "object_masks.npz"  # beside the dataset (`corevla data langswitch --object-masks`)
+PARTS_DIR = "object_masks_parts"  # live per-frame masks of each episode, before they are joined
 SLOTS = 3
 NO_GRASP_FRACTION = 0.4
+MIN_AREA = 0.25  # heatmap cells: an object less visible than this is not labelled
 
 
 def first_grasp(gripper: np.ndarray) -> int | None:
@@ -48,19 +61,111 @@ def pooled_mask(seg: np.ndarray, sid: int, grid: int) -> np.ndarray:
     return cv2.resize(m, (grid, grid), interpolation=cv2.INTER_AREA)
 
 
+def slot_names(ins) -> list[str]:
+    """The objects of slots 0.. of an instruction (see the module docstring)."""
+    names = [ins.color, *(ins.base or ())]
+    if ins.skill in ("pick", "place"):
+        names.append(f"{'marker' if ins.skill == 'pick' else 'bin'}_{ins.slot}")
+    return names
+
+
+def observation_masks(obs, names: list[str], grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Masks [n_cam, SLOTS, grid, grid] (each valid one sums to 1) and valid [n_cam, SLOTS]
+    of ``names`` in an observation taken ``with_frames``."""
+    masks = np.zeros((len(CAMERAS), SLOTS, grid, grid), np.float32)
+    valid = np.zeros((len(CAMERAS), SLOTS), bool)
+    for c, cam in enumerate(CAMERAS):
+        for s, name in enumerate(names):
+            m = pooled_mask(obs.frames[cam].segmentation, obs.seg_ids[name], grid)
+            if m.sum() > MIN_AREA:
+                masks[c, s], valid[c, s] = m / m.sum(), True
+    return masks, valid
+
+
+class FrameMasks:
+    """Live per-frame masks of one episode: ``add(obs)`` at every recorded frame."""
+
+    def __init__(self, ins, grid: int = 32):
+        self.names, self.grid = slot_names(ins), grid
+        self.maps: list[np.ndarray] = []
+        self.index: list[np.ndarray] = []
+
+    def add(self, obs) -> None:
+        masks, valid = observation_masks(obs, self.names, self.grid)
+        row = np.full(valid.shape, -1, np.int32)
+        for c, s in zip(*np.nonzero(valid)):
+            row[c, s] = len(self.maps)
+            self.maps.append(masks[c, s].astype(np.float16))
+        self.index.append(row)
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        maps = np.stack(self.maps) if self.maps else np.zeros((0, self.grid, self.grid), np.float16)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, maps=maps, index=np.stack(self.index))
+        os.replace(tmp, path)
+
+
+def part_path(root: Path, skill: str, seed: int) -> Path:
+    """Where the live masks of the episode of ``skill`` at ``seed`` wait to be joined."""
+    return Path(root) / PARTS_DIR / f"{skill}_{seed:07d}.npz"
+
+
+def _sources(root: Path) -> dict[int, dict]:
+    """Dataset episode index -> its recording's extras (skill, seed, ...)."""
+    from corevla.data.schema import SOURCES_PATH
+
+    src_file = root / SOURCES_PATH
+    if not src_file.exists():
+        raise FileNotFoundError(f"{src_file} not found: masks need a dataset written by `corevla data langswitch`")
+    return {int(r["episode_index"]): r["extra"] for r in map(json.loads, src_file.read_text().splitlines())}
+
+
+def join_frame_masks(dataset: str | Path, out: str | Path) -> Path | None:
+    """Join the live per-frame masks of every episode of ``dataset`` into one file in
+    dataset order; None (nothing written) if some episode was recorded without them."""
+    from corevla.data import load_dataset
+
+    root = Path(dataset)
+    by_episode = _sources(root)
+    ds = load_dataset(root, keys=["action"], progress=False)
+    paths = [part_path(root, by_episode[int(i)]["skill"], int(by_episode[int(i)]["seed"])) for i in ds.episode_index]
+    if not all(p.exists() for p in paths):
+        return None
+    maps, index, lengths = [], [], []
+    offset = 0
+    for j, p in enumerate(paths):
+        d = np.load(p)
+        n = int(ds.episode_to[j] - ds.episode_from[j])
+        if len(d["index"]) != n:
+            raise ValueError(f"{p}: masks of {len(d['index'])} frames, episode {ds.episode_index[j]} has {n}; "
+                             "delete the part and record the episode again")
+        maps.append(d["maps"])
+        index.append(np.where(d["index"] >= 0, d["index"] + offset, -1).astype(np.int32))
+        offset += len(d["maps"])
+        lengths.append(n)
+    out = Path(out)
+    np.savez_compressed(out, format="frames", maps=np.concatenate(maps), index=np.concatenate(index),
+                        episode_index=ds.episode_index, episode_length=np.array(lengths), cameras=np.array(CAMERAS))
+    return out
+
+
+def write_object_masks(dataset: str | Path, out: str | Path | None = None, progress: bool = True) -> Path:
+    """``DIR/object_masks.npz``: the live per-frame masks if every episode has them, else
+    (a clean dataset recorded without them) from each seed's reset scene."""
+    out = Path(out) if out is not None else Path(dataset) / MASKS_FILE
+    return join_frame_masks(dataset, out) or record_object_masks(dataset, out, progress=progress)
+
+
 def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, progress: bool = True) -> Path:
     """Reset every demonstration's scene and write the masks of the objects its instruction
-    names to ``out``."""
+    names to ``out`` (clean demonstrations only: a takeover episode starts elsewhere)."""
     from corevla.data import load_dataset
-    from corevla.data.schema import SOURCES_PATH
     from corevla.envs.langswitch.env import LangSwitchEnv
     from corevla.envs.langswitch.pairs import draw_instructions
 
     root = Path(dataset)
-    src_file = root / SOURCES_PATH
-    if not src_file.exists():
-        raise FileNotFoundError(f"{src_file} not found: masks need a dataset written by `corevla data langswitch`")
-    by_episode = {int(r["episode_index"]): r["extra"] for r in map(json.loads, src_file.read_text().splitlines())}
+    by_episode = _sources(root)
     ds = load_dataset(root, keys=["action"], progress=False)
     sources = [by_episode[int(i)] for i in ds.episode_index]
     taken = [int(i) for i, src in zip(ds.episode_index, sources) if "takeover_query" in src]
@@ -82,15 +187,7 @@ def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, pr
                 raise ValueError(f"{root}: episode {ds.episode_index[j]} says {ds.episode_task[j]!r}, its seed "
                                  f"draws {ins.text!r}: the dataset was not recorded by this corevla version")
             env.reset(seed, ins)
-            obs = env.observe(with_frames=True)
-            names = [ins.color, *(ins.base or ())]
-            if ins.skill in ("pick", "place"):
-                names.append(f"{'marker' if ins.skill == 'pick' else 'bin'}_{ins.slot}")
-            for c, cam in enumerate(CAMERAS):
-                for s, name in enumerate(names):
-                    m = pooled_mask(obs.frames[cam].segmentation, obs.seg_ids[name], grid)
-                    if m.sum() > 0.25:  # at least a quarter of a heatmap cell visible
-                        masks[j, c, s], valid[j, c, s] = m / m.sum(), True
+            masks[j], valid[j] = observation_masks(env.observe(with_frames=True), slot_names(ins), grid)
             g = ds.frames["action"][ds.episode_from[j] : ds.episode_to[j], 6]
             grasp = first_grasp(g)
             until[j, 0] = len(g)  # base camera: goals and base cubes stay put

@@ -123,42 +123,64 @@ def _joined(caches: list):
     return caches[0] if len(caches) == 1 else np.concatenate(caches)
 
 
-def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig, total: int | None = None) -> dict:
-    """Per-frame heatmap targets from an object-masks file: the episode of every frame,
-    the masks [E, n_cam, slots, S*S] and which (frame, camera, slot) are labelled.
-    ``total`` > frames.num_frames: further (other sources') frames follow, unlabelled."""
+def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) -> dict:
+    """Heatmap targets of one source from its object-masks file (either format of
+    envs/langswitch/object_masks.py): ``maps`` [M, S*S] float16 and ``index``
+    [n_frames, n_cam, slots] int64, the row of ``maps`` of each (frame, camera, slot) or
+    -1 where unlabelled."""
     d = np.load(path)
     e = len(frames.episode_from)
-    if d["masks"].shape[0] != e or list(d["cameras"]) != list(mcfg.image_keys):
-        raise ValueError(f"{path}: masks of {d['masks'].shape[0]} episodes / cameras {list(d['cameras'])}, the data "
+    n_ep = len(d["episode_index"])
+    if n_ep != e or list(d["cameras"]) != list(mcfg.image_keys):
+        raise ValueError(f"{path}: masks of {n_ep} episodes / cameras {list(d['cameras'])}, the data "
                          f"has {e} episodes / cameras {list(mcfg.image_keys)}; record them for this dataset")
     if frames.episode_index is not None and not np.array_equal(d["episode_index"], frames.episode_index):
         raise ValueError(f"{path}: episode indices differ from the dataset's; record the masks again")
-    slots = d["masks"].shape[2]
+    per_frame = "format" in d and str(d["format"]) == "frames"
+    maps = d["maps"] if per_frame else d["masks"][d["valid"]]  # [M, S, S]
+    slots = d["index"].shape[2] if per_frame else d["masks"].shape[2]
     if mcfg.keypoint_heads < slots:
         raise ValueError(f"object masks label {slots} cubes; the model has {mcfg.keypoint_heads} keypoint_heads")
     side = mcfg.vision_grid * mcfg.colour_cells
-    if d["masks"].shape[-1] != side:
-        raise ValueError(f"{path}: {d['masks'].shape[-1]}-pixel masks, the keypoint heatmaps are {side}")
-    ep = np.repeat(np.arange(e), frames.episode_to - frames.episode_from)
-    offset = np.arange(frames.num_frames) - frames.episode_from[ep]
-    until = d["until"] if d["until"].ndim == 3 else d["until"][:, :, None]  # [E, n_cam(, slots)]
-    labelled = d["valid"][ep] & (offset[:, None, None] < until[ep])
-    extra = (total or frames.num_frames) - frames.num_frames
-    if extra > 0:
-        ep = np.concatenate([ep, np.zeros(extra, dtype=ep.dtype)])
-        labelled = np.concatenate([labelled, np.zeros((extra, *labelled.shape[1:]), dtype=bool)])
-    return dict(episode=torch.from_numpy(ep), labelled=torch.from_numpy(labelled),
-                masks=torch.from_numpy(d["masks"].reshape(e, *d["masks"].shape[1:3], -1)))
+    if maps.shape[-1] != side:
+        raise ValueError(f"{path}: {maps.shape[-1]}-pixel masks, the keypoint heatmaps are {side}")
+    if per_frame:
+        if not np.array_equal(d["episode_length"], frames.episode_to - frames.episode_from):
+            raise ValueError(f"{path}: episode lengths differ from the dataset's; record the masks again")
+        index = d["index"].astype(np.int64)
+    else:  # one map per episode, labelled on its first ``until`` frames
+        row = np.full(d["valid"].shape, -1, np.int64)
+        row[d["valid"]] = np.arange(len(maps))
+        ep = np.repeat(np.arange(e), frames.episode_to - frames.episode_from)
+        offset = np.arange(frames.num_frames) - frames.episode_from[ep]
+        until = d["until"] if d["until"].ndim == 3 else d["until"][:, :, None]  # [E, n_cam(, slots)]
+        index = np.where(offset[:, None, None] < until[ep], row[ep], -1)
+    return dict(maps=torch.from_numpy(maps.reshape(len(maps), -1).astype(np.float16)), index=torch.from_numpy(index))
+
+
+def join_mask_targets(targets: list, sizes: list[int], slots: int, n_cam: int) -> dict:
+    """One target set for several sources in order (None: that source is unlabelled)."""
+    maps, index, offset = [], [], 0
+    for t, n in zip(targets, sizes):
+        if t is None:
+            index.append(torch.full((n, n_cam, slots), -1, dtype=torch.long))
+            continue
+        if t["index"].shape[1:] != (n_cam, slots):
+            raise ValueError(f"object masks of {t['index'].shape[2]} slots / {t['index'].shape[1]} cameras do "
+                             f"not match the other sources' {slots} / {n_cam}")
+        maps.append(t["maps"])
+        index.append(torch.where(t["index"] >= 0, t["index"] + offset, -1))
+        offset += len(t["maps"])
+    return dict(maps=torch.cat(maps), index=torch.cat(index))
 
 
 def keypoint_mask_loss(heatmaps: torch.Tensor, targets: dict, idx: torch.Tensor) -> torch.Tensor:
     """Cross-entropy between the first instruction keypoints' heatmaps [B, n_cam, Q, S, S]
     and the labelled object masks of frames ``idx`` (mean over labelled maps; 0 if none)."""
-    slots = targets["masks"].shape[2]
-    logp = heatmaps[:, :, :slots].flatten(3).log_softmax(dim=-1)
-    ce = -(targets["masks"][targets["episode"][idx]] * logp).sum(-1)  # [B, n_cam, slots]
-    w = targets["labelled"][idx].to(ce.dtype)
+    row = targets["index"][idx]  # [B, n_cam, slots]
+    logp = heatmaps[:, :, : row.shape[-1]].flatten(3).log_softmax(dim=-1)
+    ce = -(targets["maps"][row.clamp_min(0)].to(logp.dtype) * logp).sum(-1)  # [B, n_cam, slots]
+    w = (row >= 0).to(ce.dtype)
     return (ce * w).sum() / w.sum().clamp_min(1.0)
 
 
@@ -188,7 +210,7 @@ def train(
     resume: bool = True,
     progress: bool = True,
     init_from: str | os.PathLike | None = None,
-    object_masks: str | os.PathLike | None = None,
+    object_masks: str | os.PathLike | list | None = None,
 ) -> dict:
     """Train minivla on ``data`` into the checkpoint directory ``out``.
 
@@ -201,8 +223,8 @@ def train(
     match (e.g. after adding a head); ignored when resuming.
     object_masks: masks of the instructed cubes and goals (envs/langswitch/object_masks.py);
     adds a cross-entropy between them and the instruction keypoints' heatmaps, weight
-    ``keypoint_mask_weight`` (training-only supervision; inference never sees them). With
-    several sources the masks label the first; the other frames are unlabelled.
+    ``keypoint_mask_weight`` (training-only supervision; inference never sees them). One
+    file labels the first source; a list gives one per source (None: unlabelled).
     Returns a summary: step, steps, losses [(step, loss)], seconds, paths.
     """
     cfg = config or TrainConfig()
@@ -256,7 +278,17 @@ def train(
         sg = frames.subgoal_deltas(tuple(mcfg.subgoal_horizons))
         subgoal = torch.from_numpy((sg - sg.mean(0)) / np.maximum(sg.std(0), 1e-3))
 
-    masks = None if object_masks is None else keypoint_mask_targets(object_masks, parts[0], mcfg, frames.num_frames)
+    masks = None
+    if object_masks is not None:
+        files = list(object_masks) if isinstance(object_masks, (list, tuple)) else [object_masks]
+        if len(files) > len(parts) or (len(files) > 1 and len(files) != len(parts)):
+            raise ValueError(f"{len(files)} object-mask files for {len(parts)} data sources: give one file (it "
+                             "labels the first source) or one per source (None / '-' for an unlabelled one)")
+        files += [None] * (len(parts) - len(files))
+        per_source = [None if f is None else keypoint_mask_targets(f, q, mcfg) for f, q in zip(files, parts)]
+        if any(t is not None for t in per_source):
+            slots = next(t for t in per_source if t is not None)["index"].shape[2]
+            masks = join_mask_targets(per_source, [q.num_frames for q in parts], slots, len(mcfg.image_keys))
 
     # ---- model, optimiser, random stream
     model = MiniVLA(mcfg, vision_dim, seed=cfg.seed)
@@ -391,14 +423,29 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--keypoint-heads", type=int, default=m.keypoint_heads,
                     help="instruction-conditioned keypoints per camera (0 = off)")
     ap.add_argument("--keypoint-static", type=int, default=m.keypoint_static, help="learned keypoints per camera")
-    ap.add_argument("--object-masks", default=None,
+    ap.add_argument("--object-masks", nargs="+", default=None, metavar="MASKS",
                     help="masks of the instructed cubes and goals (`corevla data langswitch --object-masks`) "
-                    "that supervise the keypoints")
+                    "that supervise the keypoints: one file (labels the first --data source), one per source "
+                    "('-' = none), or 'auto' (each source's DIR/object_masks.npz where it exists)")
     ap.add_argument("--keypoint-mask-weight", type=float, default=d.keypoint_mask_weight)
     ap.add_argument("--init-from", default=None,
                     help="start a fresh run from this checkpoint's matching tensors (warm start)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
+
+
+def _mask_files(values: list[str] | None, data: list[str]) -> list | None:
+    """--object-masks values as train()'s list (see build_parser)."""
+    if values is None:
+        return None
+    if values == ["auto"]:
+        from corevla.envs.langswitch.object_masks import MASKS_FILE
+
+        found = [str(Path(d) / MASKS_FILE) if (Path(d) / MASKS_FILE).is_file() else None for d in data]
+        if not any(found):
+            raise ValueError(f"--object-masks auto: no {MASKS_FILE} in any --data directory")
+        return found
+    return [None if v == "-" else v for v in values]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -414,8 +461,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         data = args.data[0] if len(args.data) == 1 else args.data
+        masks = _mask_files(args.object_masks, args.data)
         res = train(data, args.out, config=cfg, stop_after=args.stop_after, resume=not args.no_resume,
-                    progress=not args.no_progress, init_from=args.init_from, object_masks=args.object_masks)
+                    progress=not args.no_progress, init_from=args.init_from, object_masks=masks)
     except (ValueError, FileNotFoundError) as e:
         print(f"corevla train: error: {e}", file=sys.stderr)
         return 2
