@@ -571,7 +571,8 @@ def test_keypoint_mask_loss_rewards_heatmaps_on_the_labelled_cube(tmp_path):
         moving[i, 1, 0, 5, 7 + i] = 20.0
     assert keypoint_mask_loss(moving, f, idx) < 0.01 < 10.0 < keypoint_mask_loss(on, f, idx)
     # several sources: rows are offset, an unlabelled source gets none
-    j = join_mask_targets([t, None, f], [n, 4, n], 3, 2)
+    assert join_mask_targets([None], [n]) is None
+    j = join_mask_targets([t, None, f], [n, 4, n])
     assert j["index"].shape == (2 * n + 4, 2, 3) and not (j["index"][n : n + 4] >= 0).any()
     assert torch.equal(j["index"][:n], t["index"])
     last = torch.arange(n + 4, 2 * n + 4)

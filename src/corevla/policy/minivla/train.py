@@ -158,8 +158,13 @@ def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) 
     return dict(maps=torch.from_numpy(maps.reshape(len(maps), -1).astype(np.float16)), index=torch.from_numpy(index))
 
 
-def join_mask_targets(targets: list, sizes: list[int], slots: int, n_cam: int) -> dict:
-    """One target set for several sources in order (None: that source is unlabelled)."""
+def join_mask_targets(targets: list, sizes: list[int]) -> dict | None:
+    """One target set for several sources of ``sizes`` frames in order (None: that source
+    is unlabelled; None back when all are)."""
+    labelled = [t for t in targets if t is not None]
+    if not labelled:
+        return None
+    n_cam, slots = labelled[0]["index"].shape[1:]
     maps, index, offset = [], [], 0
     for t, n in zip(targets, sizes):
         if t is None:
@@ -286,9 +291,7 @@ def train(
                              "labels the first source) or one per source (None / '-' for an unlabelled one)")
         files += [None] * (len(parts) - len(files))
         per_source = [None if f is None else keypoint_mask_targets(f, q, mcfg) for f, q in zip(files, parts)]
-        if any(t is not None for t in per_source):
-            slots = next(t for t in per_source if t is not None)["index"].shape[2]
-            masks = join_mask_targets(per_source, [q.num_frames for q in parts], slots, len(mcfg.image_keys))
+        masks = join_mask_targets(per_source, [q.num_frames for q in parts])
 
     # ---- model, optimiser, random stream
     model = MiniVLA(mcfg, vision_dim, seed=cfg.seed)
