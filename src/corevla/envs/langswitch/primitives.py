@@ -24,6 +24,7 @@ SAFE_Z = 0.14  # transit height of the TCP (bins and cubes are below 0.06 m)
 HOVER = 0.07  # approach height above a grasp or release point
 GRASP_STEPS = 10
 RELEASE_STEPS = 8
+FINGER_CLEARANCE = 0.035  # finger-to-other-cube-centre distance (xy) a grasp axis must keep
 
 
 @dataclass
@@ -83,20 +84,29 @@ class Primitives:
         yield from self.pl.move_to(self.pl.down_pose([xy[0], xy[1], z], closing), gripper)
 
     def grasp_axis(self, color: str) -> np.ndarray:
-        """Finger axis for a top-down grasp: the cube face normal whose finger positions
-        keep the most clearance from the other cubes (ties: least wrist rotation)."""
-        p, q = self.cube_pose(color)
-        R = quat_to_matrix(q)
+        """Finger axis for a top-down grasp: the current one (no wrist turn; closing
+        squares a turned cube to the fingers), unless its fingers would come within
+        ``FINGER_CLEARANCE`` of another cube; then whichever of it and the perpendicular
+        axis keeps more clearance.
+
+        A demonstrator a behaviour-cloned policy can follow: with grasps squared to the
+        cube's faces (the first rule, up to 90 degrees of wrist turn picked by clearance)
+        the policy had to read a small cube's yaw modulo 90 degrees from the wrist camera;
+        trained on them it turned its wrist on and on above the cube instead of
+        descending (wrist-joint range 2.6-6.9 rad in 8 of 13 failed grasping episodes).
+        """
+        p, _ = self.cube_pose(color)
         others = [self.cube_pose(c)[0] for c in self.env.layout.colors if c != color]
         cur = self.pl.current_closing()
 
-        def score(ax):
+        def clearance(ax):
             fingers = [p + s * (L.CUBE_HALF + 0.015) * ax for s in (1, -1)]
-            clear = min([np.linalg.norm((f - o)[:2]) for f in fingers for o in others] + [1.0])
-            return (round(min(clear, 0.06), 3), abs(float(ax @ cur)))
+            return min([np.linalg.norm((f - o)[:2]) for f in fingers for o in others] + [1.0])
 
-        cands = [R[:, k] for k in range(3) if abs(R[2, k]) < 0.5]
-        return max(cands, key=score) if cands else self.pl.cube_closing(q)
+        if clearance(cur) >= FINGER_CLEARANCE:
+            return cur
+        perp = np.array([-cur[1], cur[0], 0.0])
+        return perp if clearance(perp) > clearance(cur) else cur
 
     def grasp(self, color: str) -> Actions:
         """Top-down grasp of a cube; returns True when the gripper holds it."""
