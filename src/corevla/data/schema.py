@@ -23,6 +23,7 @@ INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
 SOURCES_PATH = "meta/corevla_sources.jsonl"  # ours: episode_index -> staging id + extras
+MASKS_FILE = "object_masks.npz"  # ours, beside meta/: object masks (`corevla data langswitch --object-masks`)
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"

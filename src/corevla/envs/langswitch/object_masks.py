@@ -38,8 +38,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from corevla.data.schema import MASKS_FILE
+
 CAMERAS = ("base", "wrist")
-MASKS_FILE = "object_masks.npz"  # beside the dataset (`corevla data langswitch --object-masks`)
 PARTS_DIR = "object_masks_parts"  # live per-frame masks of each episode, before they are joined
 SLOTS = 3
 NO_GRASP_FRACTION = 0.4

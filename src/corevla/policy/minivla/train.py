@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from corevla.data.schema import MASKS_FILE
 from corevla.policy.minivla.configuration import MiniVLAConfig, TrainConfig
 from corevla.policy.minivla.data import TrainingFrames, concat_frames, load_training_frames
 from corevla.policy.minivla.encoders import colour_channels
@@ -442,8 +443,6 @@ def _mask_files(values: list[str] | None, data: list[str]) -> list | None:
     if values is None:
         return None
     if values == ["auto"]:
-        from corevla.envs.langswitch.object_masks import MASKS_FILE
-
         found = [str(Path(d) / MASKS_FILE) if (Path(d) / MASKS_FILE).is_file() else None for d in data]
         if not any(found):
             raise ValueError(f"--object-masks auto: no {MASKS_FILE} in any --data directory")
