@@ -131,16 +131,6 @@ class Planner:
             c = -c
         return self.env.task.agent.build_grasp_pose(DOWN, c, np.asarray(p, dtype=np.float64))
 
-    def cube_closing(self, quat_wxyz: np.ndarray) -> np.ndarray:
-        """The cube face normal (in the table plane) closest to the current finger axis."""
-        from corevla.geometry import quat_to_matrix
-
-        R = quat_to_matrix(quat_wxyz)
-        cur = self.tcp().to_transformation_matrix()[:3, 1]
-        cands = [R[:, 0], -R[:, 0], R[:, 1], -R[:, 1]]
-        cands = [c for c in cands if abs(c[2]) < 0.5] or [np.array([0.0, 1.0, 0.0])]
-        return max(cands, key=lambda c: float(c @ cur))
-
     def current_closing(self) -> np.ndarray:
         c = self.tcp().to_transformation_matrix()[:3, 1].copy()
         c[2] = 0.0
