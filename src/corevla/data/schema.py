@@ -198,3 +198,28 @@ def _unpng(data: bytes) -> np.ndarray:
     if img is None:
         raise DatasetFormatError("an image cell holds bytes that are not a decodable PNG/JPEG")
     return np.ascontiguousarray(img[..., ::-1])
+
+
+def join_mask_rows(parts: list, sizes: list[int]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Join the object-mask rows of sources in order, the layout of ``MASKS_FILE``: each
+    part is ``(maps [M_i, ...], index [n_i, ...])`` with ``index`` the row of ``maps`` of
+    each (frame, camera, slot), -1 where unlabelled, or None for a source of ``sizes[i]``
+    unlabelled frames. Back: one ``maps`` and one ``index`` (each part's rows offset by
+    the maps before it), or None when every part is None."""
+    labelled = [p for p in parts if p is not None]
+    if not labelled:
+        return None
+    cell = labelled[0][1].shape[1:]
+    maps, index, offset = [], [], 0
+    for part, n in zip(parts, sizes):
+        if part is None:
+            index.append(np.full((n, *cell), -1, np.int64))
+            continue
+        m, ix = part
+        if ix.shape[1:] != cell or len(ix) != n:
+            raise ValueError(f"object masks indexed {tuple(ix.shape)} do not match {n} frames x {cell} "
+                             "(cameras, slots) of the other sources; record the masks again for this dataset")
+        maps.append(m)
+        index.append(np.where(ix >= 0, ix.astype(np.int64) + offset, -1))
+        offset += len(m)
+    return np.concatenate(maps), np.concatenate(index)

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from corevla.data.schema import MASKS_FILE
+from corevla.data.schema import MASKS_FILE, join_mask_rows
 
 CAMERAS = ("base", "wrist")
 PARTS_DIR = "object_masks_parts"  # live per-frame masks of each episode, before they are joined
@@ -133,20 +133,18 @@ def join_frame_masks(dataset: str | Path, out: str | Path) -> Path | None:
     paths = [part_path(root, by_episode[int(i)]["skill"], int(by_episode[int(i)]["seed"])) for i in ds.episode_index]
     if not all(p.exists() for p in paths):
         return None
-    maps, index, lengths = [], [], []
-    offset = 0
+    parts, lengths = [], []
     for j, p in enumerate(paths):
         d = np.load(p)
         n = int(ds.episode_to[j] - ds.episode_from[j])
         if len(d["index"]) != n:
             raise ValueError(f"{p}: masks of {len(d['index'])} frames, episode {ds.episode_index[j]} has {n}; "
                              "delete the part and record the episode again")
-        maps.append(d["maps"])
-        index.append(np.where(d["index"] >= 0, d["index"] + offset, -1).astype(np.int32))
-        offset += len(d["maps"])
+        parts.append((d["maps"], d["index"]))
         lengths.append(n)
+    maps, index = join_mask_rows(parts, lengths)
     out = Path(out)
-    np.savez_compressed(out, format="frames", maps=np.concatenate(maps), index=np.concatenate(index),
+    np.savez_compressed(out, format="frames", maps=maps, index=index.astype(np.int32),
                         episode_index=ds.episode_index, episode_length=np.array(lengths), cameras=np.array(CAMERAS))
     return out
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from corevla.data.schema import MASKS_FILE
+from corevla.data.schema import MASKS_FILE, join_mask_rows
 from corevla.policy.minivla.configuration import MiniVLAConfig, TrainConfig
 from corevla.policy.minivla.data import TrainingFrames, concat_frames, load_training_frames
 from corevla.policy.minivla.encoders import colour_channels
@@ -161,23 +161,11 @@ def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) 
 
 def join_mask_targets(targets: list, sizes: list[int]) -> dict | None:
     """One target set for several sources of ``sizes`` frames in order (None: that source
-    is unlabelled; None back when all are)."""
-    labelled = [t for t in targets if t is not None]
-    if not labelled:
+    is unlabelled; None back when all are): ``corevla.data.schema.join_mask_rows``."""
+    joined = join_mask_rows([None if t is None else (t["maps"].numpy(), t["index"].numpy()) for t in targets], sizes)
+    if joined is None:
         return None
-    n_cam, slots = labelled[0]["index"].shape[1:]
-    maps, index, offset = [], [], 0
-    for t, n in zip(targets, sizes):
-        if t is None:
-            index.append(torch.full((n, n_cam, slots), -1, dtype=torch.long))
-            continue
-        if t["index"].shape[1:] != (n_cam, slots):
-            raise ValueError(f"object masks of {t['index'].shape[2]} slots / {t['index'].shape[1]} cameras do "
-                             f"not match the other sources' {slots} / {n_cam}")
-        maps.append(t["maps"])
-        index.append(torch.where(t["index"] >= 0, t["index"] + offset, -1))
-        offset += len(t["maps"])
-    return dict(maps=torch.cat(maps), index=torch.cat(index))
+    return dict(maps=torch.from_numpy(joined[0]), index=torch.from_numpy(joined[1]))
 
 
 def keypoint_mask_loss(heatmaps: torch.Tensor, targets: dict, idx: torch.Tensor) -> torch.Tensor:
