@@ -6,6 +6,10 @@ It only fills in environment variables that are not already set:
   (``tools/setup_vulkan.sh``) when the machine has no Vulkan GPU driver.
 - ``MS_ASSET_DIR``: a folder whose ``data/robots/xarm6`` holds the xArm6 robot files
   (``tools/setup_assets.sh`` links them there).
+
+Worker pools: :func:`guarded_worker_init` / :func:`raise_worker_error` carry a worker's
+start-up error to the first job (``multiprocessing.Pool`` restarts a worker whose
+initializer raises, endlessly: the run would hang instead of failing).
 """
 
 from __future__ import annotations
@@ -41,3 +45,20 @@ def prepare_simulator() -> None:
 def xarm6_dir() -> Path:
     prepare_simulator()
     return Path(os.environ["MS_ASSET_DIR"]) / "data" / "robots" / "xarm6"
+
+
+_WORKER_ERROR: list[str] = []
+
+
+def guarded_worker_init(init, *args) -> None:
+    """Pool initializer: run ``init(*args)``, keeping its error for :func:`raise_worker_error`."""
+    try:
+        init(*args)
+    except Exception as e:  # noqa: BLE001 - reported by the worker's first job
+        _WORKER_ERROR.append(f"{type(e).__name__}: {e}")
+
+
+def raise_worker_error() -> None:
+    """Call first in every pool job: re-raise the worker's start-up error in the parent."""
+    if _WORKER_ERROR:
+        raise RuntimeError(f"a worker process could not start: {_WORKER_ERROR[0]}")

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from corevla.config import CoReConfig
 from corevla.envs.langswitch.instructions import SKILLS
+from corevla.runtime import guarded_worker_init, prepare_simulator, raise_worker_error
 
 BANK_SEEDS = (0, 500)
 
@@ -42,6 +43,7 @@ def _rollout(job: tuple[str, int]):
     from corevla.bench.episode import run_episode
     from corevla.envs.langswitch.pairs import make_spec
 
+    raise_worker_error()
     skill, seed = job
     ctrl = _W["ctrl"]
     rec = run_episode(_W["env"], ctrl, make_spec(seed, skill, None, None))
@@ -67,8 +69,10 @@ def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: 
     actions: list[np.ndarray] = []
     tried = 0
     bar = tqdm(total=episodes_per_task * len(skills), desc=f"bank {policy_name}", unit="ep")
+    prepare_simulator()
     ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(policy_name, config.detection_samples)) as pool:
+    init = (_init_worker, policy_name, config.detection_samples)
+    with ctx.Pool(workers, initializer=guarded_worker_init, initargs=init) as pool:
         for skill in skills:
             seed_iter = iter(range(*seed_range))
             window: list = []  # in-flight rollouts of this skill, oldest seed first

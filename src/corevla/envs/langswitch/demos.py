@@ -28,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from corevla.envs.langswitch.instructions import SKILLS
+from corevla.runtime import guarded_worker_init, prepare_simulator, raise_worker_error
 
 if TYPE_CHECKING:
     from corevla.envs.langswitch.object_masks import FrameMasks
@@ -104,6 +105,27 @@ def record_episode(
 _W: dict = {}
 
 
+def claim_recording(staging: Path):
+    """An exclusive lock (``flock``) on ``staging/recorder.lock`` for this run, held until the
+    returned file is closed: a second recorder into the same dataset would repeat its seeds."""
+    import fcntl
+
+    f = open(staging / "recorder.lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "another process"
+        f.close()
+        raise RuntimeError(f"{staging.parent} is being recorded by {holder}; wait for that run or stop it "
+                           "(what it has recorded is kept, and a rerun of the same command resumes)") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()}")
+    f.flush()
+    return f
+
+
 def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0,
                  masks: bool = False) -> None:
     import torch
@@ -131,6 +153,7 @@ def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None
 
 
 def _work(job: tuple[str, int]) -> tuple[str, int, bool, str, int]:
+    raise_worker_error()
     skill, seed = job
     pol = _W["policy"]
     frames, text, reason, fm = record_episode(_W["env"], _W["planner"], skill, seed, policy=pol,
@@ -176,8 +199,10 @@ def record_dataset(
     for s in skills:
         if s not in SKILLS:
             raise ValueError(f"unknown skill {s!r}; valid skills: {', '.join(SKILLS)}")
+    prepare_simulator()  # a missing driver or robot file fails here, before any worker starts
     out.mkdir(parents=True, exist_ok=True)
     writer = DatasetWriter(out, langswitch_features(camera_size, camera_size), 20, "xarm6")
+    lock = claim_recording(writer.staging)
     rejected_path = out / REJECTED_FILE
     rejected = set()
     if rejected_path.exists():
@@ -213,7 +238,7 @@ def record_dataset(
     jobs = plan_round()
     ctx = mp.get_context("spawn")
     init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks)
-    pool = ctx.Pool(workers, initializer=_init_worker, initargs=init) if workers > 1 else None
+    pool = ctx.Pool(workers, initializer=guarded_worker_init, initargs=(_init_worker, *init)) if workers > 1 else None
     if pool is None:
         _init_worker(*init)
     n_frames = 0
@@ -240,6 +265,7 @@ def record_dataset(
         elif _W:
             _W.pop("env").close()
             _W.clear()
+        lock.close()
     short = {s: clean[s] for s in skills if clean[s] < episodes_per_skill}
     if short:
         raise RuntimeError(f"not enough clean episodes within the seed budget: {short}")
