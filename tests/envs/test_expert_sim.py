@@ -94,3 +94,26 @@ def test_expert_builds_a_pyramid(env, planner):
     ins = draw_instructions(2, "stack")[0]
     env.set_instruction(ins)
     assert _solve(env, planner, ins) is not None
+
+
+def test_pyramid_expert_continues_with_a_base_cube_in_hand(env, planner):
+    """Taking over with base a in hand (bases apart), the expert puts a beside b: b stays
+    where it is (from a clean start b moves beside a), and the pyramid is built."""
+    from corevla.envs.langswitch.pairs import draw_instructions
+    from corevla.envs.langswitch.planner import run
+    from corevla.envs.langswitch.primitives import Primitives
+
+    env.reset(2)
+    ins = draw_instructions(2, "stack")[0]
+    env.set_instruction(ins)
+    a, b = ins.base
+    prims = Primitives(env, planner)
+    assert run(env, prims.grasp(a)) is True and prims.holding() == a
+    b0 = env.scene_state().objects[b].position.copy()
+    a0 = env.scene_state().objects[a].position.copy()
+    assert np.linalg.norm(a0[:2] - b0[:2]) > 0.1  # the bases are apart
+    assert _solve(env, planner, ins) is not None
+    objs = env.scene_state().objects
+    assert np.linalg.norm(objs[b].position[:2] - b0[:2]) < 0.01
+    assert np.linalg.norm(objs[a].position[:2] - b0[:2]) < 2 * L.CUBE_HALF + 0.015
+

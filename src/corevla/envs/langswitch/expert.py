@@ -111,22 +111,26 @@ class ScriptedExpert:
     def _stack(self) -> Actions:
         ins = self.ins
         top, (a, b) = ins.color, ins.base
-        yield from self._drop_unwanted(None)
+        # From a clean start base b moves beside base a. A base cube already in hand while the
+        # bases are apart moves beside the other one instead (no set-aside and re-grasp): the
+        # expert continues what a policy it takes over from has started.
+        mover, anchor = b, a
+        held = self.prims.holding()
+        if held in (a, b) and not self._bases_adjacent(a, b):
+            mover, anchor = held, (b if held == a else a)
+        yield from self._drop_unwanted(mover)
         # 1) take apart anything stacked: every cube off the table is set aside, top first
         view = self.env.view()
         for i in np.argsort(-view.cube_pos[:, 2]):
             c = view.colors[i]
-            if not self.env.view().on_table(i):
+            if c != self.prims.holding() and not self.env.view().on_table(i):
                 yield from self._set_aside(c)
-        # 2) put base b beside base a (same yaw, gap BASE_GAP)
-        view = self.env.view()
-        ia, ib = view.idx(a), view.idx(b)
-        sep = np.linalg.norm(view.cube_pos[ia, :2] - view.cube_pos[ib, :2])
-        if not (2 * L.CUBE_HALF <= sep <= 2 * L.CUBE_HALF + 0.012):
-            target_b, axis = self._beside(a, exclude=(a, b, top))
-            # fingers across the base line, so opening them does not touch cube a
+        # 2) put the mover beside the anchor base (same yaw, gap BASE_GAP)
+        if not self._bases_adjacent(a, b):
+            target, axis = self._beside(anchor, exclude=(a, b, top))
+            # fingers across the base line, so opening them does not touch the anchor
             perp = np.array([-axis[1], axis[0]])
-            res = yield from self.prims.pick_and_place(b, target_b, closing=perp, retries=1, eps_verify=0.01)
+            res = yield from self.prims.pick_and_place(mover, target, closing=perp, retries=1, eps_verify=0.01)
             if not res.ok:
                 self.failures.append(res.reason)
         # 3) top cube over the midpoint, aligned with the base line
@@ -140,6 +144,11 @@ class ScriptedExpert:
             self.failures.append(res.reason)
 
     # --------------------------------------------------------------- helpers
+    def _bases_adjacent(self, a: str, b: str) -> bool:
+        view = self.env.view()
+        sep = np.linalg.norm(view.cube_pos[view.idx(a), :2] - view.cube_pos[view.idx(b), :2])
+        return bool(2 * L.CUBE_HALF <= sep <= 2 * L.CUBE_HALF + 0.012)
+
     def _beside(self, anchor: str, exclude: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
         """A free spot next to ``anchor`` along one of its face normals, and that axis."""
         view = self.env.view()
