@@ -124,3 +124,18 @@ def test_takeover_episodes_start_where_the_policy_left_the_robot(tmp_path):
         record_object_masks(out, tmp_path / "masks.npz", progress=False)
     with pytest.raises(ValueError, match="takeover_max_query"):
         record_dataset(out, 1, skills=["push"], takeover_policy=str(ckpt), takeover_max_query=0)
+
+
+def test_live_masks_slot_0_follows_the_cube_the_expert_handles(env):
+    """A pyramid's live masks: slot 0 marks base b while the expert moves it beside base a
+    (the same map as slot 2, b's own), then the top cube as it is carried onto the bases."""
+    from corevla.envs.langswitch.demos import record_episode
+    from corevla.envs.langswitch.planner import Planner
+
+    frames, text, reason, fm = record_episode(env, Planner(env), "stack", 2, masks=True)
+    assert frames is not None, reason
+    index = np.stack(fm.index)  # [T, n_cam, 3]
+    base0, base2 = index[0, 0, 0], index[0, 0, 2]  # the static camera, frame 0: slot 0 and b
+    assert base0 >= 0 and base2 >= 0 and np.array_equal(fm.maps[base0], fm.maps[base2])
+    last0, last2 = index[-1, 0, 0], index[-1, 0, 2]
+    assert last0 >= 0 and not np.array_equal(fm.maps[last0], fm.maps[last2])

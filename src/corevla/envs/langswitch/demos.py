@@ -77,9 +77,9 @@ def record_episode(
     base, wrist, state, action = [], [], [], []
     for _ in range(cap):
         obs = env.observe(with_frames=masks)
-        if fm is not None:
-            fm.add(obs)
         a = next(expert)
+        if fm is not None:
+            fm.add(obs, expert.prims.handling)
         base.append(obs.images["base"])
         wrist.append(obs.images["wrist"])
         state.append(obs.state)

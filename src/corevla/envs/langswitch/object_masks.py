@@ -6,10 +6,13 @@ so training can add a direct one: the simulator's instance segmentation of the n
 objects, area-pooled to the keypoint heatmap grid. The policy never sees these at
 inference.
 
-Slots per episode: 0 = the manipulated cube (the top cube of a stack); 1 = the goal
-marker (pick) or bin (place), or the first base cube of a stack; 2 = the second base
-cube of a stack (empty otherwise). A map is labelled where at least a quarter of a
-heatmap cell of its object is visible.
+Slots: 0 = the manipulated cube; 1 = the goal marker (pick) or bin (place), or the
+first base cube of a stack; 2 = the second base cube of a stack (empty otherwise). In
+live masks slot 0 is the cube the expert handles at that frame (``Primitives.handling``:
+the named cube, except while it sets another aside; for a pyramid the base it moves,
+then the top; session 7, so the keypoint that marks what to grasp next is the same in
+every skill); in reset-scene masks and before session 7, the named (top) cube. A map is
+labelled where at least a quarter of a heatmap cell of its object is visible.
 
 Two ways to get them, one file ``DIR/object_masks.npz`` either way:
 
@@ -91,8 +94,10 @@ class FrameMasks:
         self.maps: list[np.ndarray] = []
         self.index: list[np.ndarray] = []
 
-    def add(self, obs) -> None:
-        masks, valid = observation_masks(obs, self.names, self.grid)
+    def add(self, obs, handling: str | None = None) -> None:
+        """Masks of one frame; ``handling``: the cube the expert handles now (slot 0)."""
+        names = self.names if handling is None else [handling, *self.names[1:]]
+        masks, valid = observation_masks(obs, names, self.grid)
         row = np.full(valid.shape, -1, np.int32)
         for c, s in zip(*np.nonzero(valid)):
             row[c, s] = len(self.maps)

@@ -48,6 +48,7 @@ class Primitives:
     def __init__(self, env: LangSwitchEnv, planner: Planner | None = None):
         self.env = env
         self.pl = planner or Planner(env)
+        self.handling: str | None = None  # the cube of the primitive in progress (or the last one)
 
     # ------------------------------------------------------------ queries
     def cube(self, color: str):
@@ -146,6 +147,7 @@ class Primitives:
             yield from self.pl.gripper(GRIPPER_OPEN, RELEASE_STEPS)
             yield from self.lift(SAFE_Z, GRIPPER_OPEN)
             return PrimitiveResult("put_down", True)
+        self.handling = held
         p, _ = self.cube_pose(held)
         target = np.array([p[0], p[1], L.CUBE_HALF])
         try:
@@ -166,6 +168,7 @@ class Primitives:
         """Move a cube to ``position`` (its centre), verified within ``eps_verify`` after release.
 
         ``closing``: finger axis at release (see :meth:`release_at`)."""
+        self.handling = color
         res = PrimitiveResult("pick_and_place", False, color)
         probe = self.pl.down_pose(np.asarray(position, dtype=np.float64), closing if closing is not None else self.pl.current_closing())
         if not (self.pl.reachable(probe) or self.pl.reachable(self.pl.down_pose(position, [1.0, 0.0, 0.0]))):
@@ -217,6 +220,7 @@ class Primitives:
 
     def push_along_x(self, color: str, goal_x: float, lateral_y: float) -> Actions:
         """Push (sign +1) or pull (-1) a cube along x with the closed gripper so its centre reaches ``goal_x``."""
+        self.handling = color
         p, _ = self.cube_pose(color)
         sign = 1.0 if goal_x > p[0] else -1.0
         closing = np.array([0.0, 1.0, 0.0])  # finger pair spans y: a broad pushing face
