@@ -9,10 +9,11 @@ inference.
 Slots: 0 = the manipulated cube; 1 = the goal marker (pick) or bin (place), or the
 first base cube of a stack; 2 = the second base cube of a stack (empty otherwise). In
 live masks slot 0 is the cube the expert handles at that frame (``Primitives.handling``:
-the named cube, except while it sets another aside; for a pyramid the base it moves,
-then the top; session 7, so the keypoint that marks what to grasp next is the same in
-every skill); in reset-scene masks and before session 7, the named (top) cube. A map is
-labelled where at least a quarter of a heatmap cell of its object is visible.
+the named cube, except while it sets another aside; for a pyramid first the base it
+moves, then the top), so that in every skill slot 0 marks what to grasp next; in
+reset-scene masks, and in live masks recorded before session 7, it is the named (top)
+cube. A map is labelled where at least a quarter of a heatmap cell of its object is
+visible.
 
 Two ways to get them, one file ``DIR/object_masks.npz`` either way:
 
