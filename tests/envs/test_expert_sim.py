@@ -116,4 +116,3 @@ def test_pyramid_expert_continues_with_a_base_cube_in_hand(env, planner):
     objs = env.scene_state().objects
     assert np.linalg.norm(objs[b].position[:2] - b0[:2]) < 0.01
     assert np.linalg.norm(objs[a].position[:2] - b0[:2]) < 2 * L.CUBE_HALF + 0.015
-

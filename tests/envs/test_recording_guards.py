@@ -5,16 +5,17 @@ import multiprocessing as mp
 
 import pytest
 
-from corevla.envs.langswitch.demos import claim_recording
+from corevla.envs.langswitch.demos import recording_lock
 from corevla.runtime import guarded_worker_init, raise_worker_error
 
 
 def test_a_second_recorder_into_the_same_dataset_is_refused(tmp_path):
-    first = claim_recording(tmp_path)
-    with pytest.raises(RuntimeError, match=r"being recorded by pid \d+.*rerun of the same command resumes"):
-        claim_recording(tmp_path)
-    first.close()  # the run ended: the next one may record
-    claim_recording(tmp_path).close()
+    with recording_lock(tmp_path):
+        with pytest.raises(RuntimeError, match=r"being recorded by pid \d+.*rerun of the same command resumes"):
+            with recording_lock(tmp_path):
+                pass
+    with recording_lock(tmp_path):  # the run ended: the next one may record
+        pass
 
 
 def test_a_worker_that_cannot_start_fails_the_first_job():

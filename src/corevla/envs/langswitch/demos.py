@@ -21,6 +21,8 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -105,25 +107,25 @@ def record_episode(
 _W: dict = {}
 
 
-def claim_recording(staging: Path):
-    """An exclusive lock (``flock``) on ``staging/recorder.lock`` for this run, held until the
-    returned file is closed: a second recorder into the same dataset would repeat its seeds."""
+@contextmanager
+def recording_lock(staging: Path) -> Iterator[None]:
+    """Hold an exclusive lock (``flock``) on ``staging/recorder.lock`` for the ``with`` block:
+    a second recorder into the same dataset would repeat its seeds."""
     import fcntl
 
-    f = open(staging / "recorder.lock", "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
+    with open(staging / "recorder.lock", "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise RuntimeError(f"{staging.parent} is being recorded by {holder}; wait for that run or stop it "
+                               "(what it has recorded is kept, and a rerun of the same command resumes)") from None
         f.seek(0)
-        holder = f.read().strip() or "another process"
-        f.close()
-        raise RuntimeError(f"{staging.parent} is being recorded by {holder}; wait for that run or stop it "
-                           "(what it has recorded is kept, and a rerun of the same command resumes)") from None
-    f.seek(0)
-    f.truncate()
-    f.write(f"pid {os.getpid()}")
-    f.flush()
-    return f
+        f.truncate()
+        f.write(f"pid {os.getpid()}")
+        f.flush()
+        yield  # closing the file releases the lock
 
 
 def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0,
@@ -202,73 +204,72 @@ def record_dataset(
     prepare_simulator()  # a missing driver or robot file fails here, before any worker starts
     out.mkdir(parents=True, exist_ok=True)
     writer = DatasetWriter(out, langswitch_features(camera_size, camera_size), 20, "xarm6")
-    lock = claim_recording(writer.staging)
-    rejected_path = out / REJECTED_FILE
-    rejected = set()
-    if rejected_path.exists():
-        for line in rejected_path.read_text().splitlines():
-            if line.strip():
-                r = json.loads(line)
-                rejected.add((r["skill"], r["seed"]))
-    done = set(writer.finished_ids())
-    next_seed = {s: seed_start for s in skills}
-    clean = {s: 0 for s in skills}
+    with recording_lock(writer.staging):
+        rejected_path = out / REJECTED_FILE
+        rejected = set()
+        if rejected_path.exists():
+            for line in rejected_path.read_text().splitlines():
+                if line.strip():
+                    r = json.loads(line)
+                    rejected.add((r["skill"], r["seed"]))
+        done = set(writer.finished_ids())
+        next_seed = {s: seed_start for s in skills}
+        clean = {s: 0 for s in skills}
 
-    def plan_round() -> list[tuple[str, int]]:
-        """Next seeds to try, skills interleaved so a partial run covers all of them."""
-        per_skill: dict[str, list[tuple[str, int]]] = {s: [] for s in skills}
-        for s in skills:
-            need = episodes_per_skill - clean[s]
-            while need > 0 and next_seed[s] < seed_start + 50 * episodes_per_skill:
-                seed = next_seed[s]
-                next_seed[s] += 1
-                if episode_id(s, seed) in done:  # recorded by an earlier run
-                    clean[s] += 1
-                    need -= 1
-                    bar.update(1)
-                elif (s, seed) not in rejected:
-                    per_skill[s].append((s, seed))
-                    need -= 1
-        jobs = []
-        for k in range(max(map(len, per_skill.values()), default=0)):
-            jobs += [per_skill[s][k] for s in skills if k < len(per_skill[s])]
-        return jobs
+        def plan_round() -> list[tuple[str, int]]:
+            """Next seeds to try, skills interleaved so a partial run covers all of them."""
+            per_skill: dict[str, list[tuple[str, int]]] = {s: [] for s in skills}
+            for s in skills:
+                need = episodes_per_skill - clean[s]
+                while need > 0 and next_seed[s] < seed_start + 50 * episodes_per_skill:
+                    seed = next_seed[s]
+                    next_seed[s] += 1
+                    if episode_id(s, seed) in done:  # recorded by an earlier run
+                        clean[s] += 1
+                        need -= 1
+                        bar.update(1)
+                    elif (s, seed) not in rejected:
+                        per_skill[s].append((s, seed))
+                        need -= 1
+            jobs = []
+            for k in range(max(map(len, per_skill.values()), default=0)):
+                jobs += [per_skill[s][k] for s in skills if k < len(per_skill[s])]
+            return jobs
 
-    bar = tqdm(total=episodes_per_skill * len(skills), desc="demos", unit="ep", dynamic_ncols=True)
-    jobs = plan_round()
-    ctx = mp.get_context("spawn")
-    init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks)
-    pool = ctx.Pool(workers, initializer=guarded_worker_init, initargs=(_init_worker, *init)) if workers > 1 else None
-    if pool is None:
-        _init_worker(*init)
-    n_frames = 0
-    try:
-        while jobs:
-            results = pool.imap_unordered(_work, jobs) if pool else map(_work, jobs)
-            for skill, seed, ok, reason, n in results:
-                if ok:
-                    clean[skill] += 1
-                    n_frames += n
-                    bar.update(1)
-                else:
-                    with open(rejected_path, "a") as f:
-                        f.write(json.dumps(dict(skill=skill, seed=seed, reason=reason)) + "\n")
-                        f.flush()
-                        os.fsync(f.fileno())
-                bar.set_postfix(frames=n_frames)
-            jobs = plan_round()
-    finally:
-        bar.close()
-        if pool is not None:
-            pool.close()
-            pool.join()
-        elif _W:
-            _W.pop("env").close()
-            _W.clear()
-        lock.close()
-    short = {s: clean[s] for s in skills if clean[s] < episodes_per_skill}
-    if short:
-        raise RuntimeError(f"not enough clean episodes within the seed budget: {short}")
-    if consolidate:
-        consolidate_dataset(out)
-    return clean
+        bar = tqdm(total=episodes_per_skill * len(skills), desc="demos", unit="ep", dynamic_ncols=True)
+        jobs = plan_round()
+        ctx = mp.get_context("spawn")
+        init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks)
+        pool = ctx.Pool(workers, initializer=guarded_worker_init, initargs=(_init_worker, *init)) if workers > 1 else None
+        if pool is None:
+            _init_worker(*init)
+        n_frames = 0
+        try:
+            while jobs:
+                results = pool.imap_unordered(_work, jobs) if pool else map(_work, jobs)
+                for skill, seed, ok, reason, n in results:
+                    if ok:
+                        clean[skill] += 1
+                        n_frames += n
+                        bar.update(1)
+                    else:
+                        with open(rejected_path, "a") as f:
+                            f.write(json.dumps(dict(skill=skill, seed=seed, reason=reason)) + "\n")
+                            f.flush()
+                            os.fsync(f.fileno())
+                    bar.set_postfix(frames=n_frames)
+                jobs = plan_round()
+        finally:
+            bar.close()
+            if pool is not None:
+                pool.close()
+                pool.join()
+            elif _W:
+                _W.pop("env").close()
+                _W.clear()
+        short = {s: clean[s] for s in skills if clean[s] < episodes_per_skill}
+        if short:
+            raise RuntimeError(f"not enough clean episodes within the seed budget: {short}")
+        if consolidate:
+            consolidate_dataset(out)
+        return clean
