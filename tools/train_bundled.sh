@@ -1,0 +1,66 @@
+#!/usr/bin/env bash
+# The bundled minivla's recipe from a bare machine (issue 3): clean demonstrations with
+# live object masks, a first training run from scratch, then DAgger-style takeover rounds,
+# each followed by a warm-started run on everything recorded so far and a quick
+# closed-loop No-Switch eval. Every stage resumes (rerun after an interruption; a stage
+# whose output is complete is skipped), and all seeds are fixed, so the same command
+# rebuilds the same data. ~40 min demos, ~15 min features and ~70 min training for round
+# 0, then ~25 + 10 + 20 min per takeover round on this 2-core machine.
+#   bash tools/train_bundled.sh [WORK_DIR]          (default /root/corevla-data/recipe)
+# INIT=CKPT   start round 0 from a checkpoint (warm start) instead of from scratch
+# ROUNDS=N    takeover rounds after round 0 (default 3)
+# STEPS0, STEPS  training steps of round 0 / of each later round (default 8000 / 2500)
+# FROM_ROUND=R  skip to round R (its policy, CKPT of round R-1, must exist)
+# EPS, STACK_EPS, TK_EPS, EVAL_EPS  episodes per skill of the demos (100), the extra stack
+#   demos (100), each takeover round (60) and each quick-eval seed set (8)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+W=${1:-/root/corevla-data/recipe}
+ROUNDS=${ROUNDS:-3}
+STEPS0=${STEPS0:-8000}
+STEPS=${STEPS:-2500}
+FROM_ROUND=${FROM_ROUND:-0}
+WORKERS=${WORKERS:-2}
+EPS=${EPS:-100}; STACK_EPS=${STACK_EPS:-100}; TK_EPS=${TK_EPS:-60}; EVAL_EPS=${EVAL_EPS:-8}
+CV=.venv/bin/corevla
+SKILLS=pick,push,pull,place,stack
+mkdir -p "$W/cache"
+log() { echo "[recipe $(date +%H:%M:%S)] $*"; }
+
+# Clean demonstrations: EPS per skill (seeds from 100000) plus STACK_EPS more stack episodes
+# (seeds from 900000; stack is the longest skill and the one policies solve least).
+data_dirs=("$W/demos" "$W/demos_stack")
+[ -f "$W/demos/meta/info.json" ] && [ -f "$W/demos/object_masks.npz" ] || {
+  log "demos"; $CV data langswitch --episodes-per-skill "$EPS" --seed-start 100000 --object-masks --workers "$WORKERS" --out "$W/demos"; }
+[ -f "$W/demos_stack/meta/info.json" ] && [ -f "$W/demos_stack/object_masks.npz" ] || {
+  log "stack demos"; $CV data langswitch --skills stack --episodes-per-skill "$STACK_EPS" --seed-start 900000 --object-masks --workers "$WORKERS" --out "$W/demos_stack"; }
+
+train_round() {  # train_round R STEPS INIT
+  local out="$W/minivla_r$1"
+  mkdir -p "$out"; [ -e "$out/cache" ] || ln -s ../cache "$out/cache"
+  local init=(); [ -n "$3" ] && init=(--init-from "$3")
+  log "train round $1 ($2 steps${3:+, from $3}) on ${data_dirs[*]}"
+  $CV train --data "${data_dirs[@]}" --out "$out" --steps "$2" --ckpt-every 500 --threads "$WORKERS" \
+    --warmup-steps "$([ -n "$3" ] && echo 100 || echo 500)" --object-masks auto "${init[@]}"
+  for s in 2000 $((2000 + EVAL_EPS)); do
+    [ -f "$W/eval_r$1_$s/summary.md" ] || $CV eval --policy "$out" --skills "$SKILLS" --episodes "$EVAL_EPS" \
+      --seed-start "$s" --validity static --workers "$WORKERS" --out "$W/eval_r$1_$s"
+  done
+}
+
+for r in $(seq 0 "$ROUNDS"); do
+  if [ "$r" -gt 0 ]; then
+    tk="$W/takeover_r$r"
+    data_dirs+=("$tk")
+    [ "$r" -lt "$FROM_ROUND" ] && continue
+    [ -f "$tk/meta/info.json" ] && [ -f "$tk/object_masks.npz" ] || {
+      log "takeover round $r from round $((r - 1))"
+      $CV data langswitch --episodes-per-skill "$TK_EPS" --seed-start $((100000 + 100000 * r)) --object-masks \
+        --takeover-policy "$W/minivla_r$((r - 1))" --workers "$WORKERS" --out "$tk"; }
+    train_round "$r" "$STEPS" "$W/minivla_r$((r - 1))"
+  else
+    [ "$FROM_ROUND" -gt 0 ] && continue
+    train_round 0 "$STEPS0" "${INIT:-}"
+  fi
+done
+log "done: $W (quick evals: $W/eval_r*/)"
