@@ -4,8 +4,8 @@
 # each followed by a warm-started run on everything recorded so far and a quick
 # closed-loop No-Switch eval. Every stage resumes (rerun after an interruption; a stage
 # whose output is complete is skipped), and all seeds are fixed, so the same command
-# rebuilds the same data. ~40 min demos, ~15 min features and ~70 min training for round
-# 0, then ~25 + 10 + 20 min per takeover round on this 2-core machine.
+# rebuilds the same data. Measured on the 2-vCPU AMD EPYC VM (session 8): demos 55 min,
+# their frozen features ~40 min, training 1.1-1.4 steps/s (8000 steps ~1.8 h).
 #   bash tools/train_bundled.sh [WORK_DIR]          (default /root/corevla-data/recipe)
 # INIT=CKPT   start round 0 from a checkpoint (warm start) instead of from scratch
 # ROUNDS=N    takeover rounds after round 0 (default 3)
@@ -26,13 +26,14 @@ CV=.venv/bin/corevla
 SKILLS=pick,push,pull,place,stack
 mkdir -p "$W/cache"
 log() { echo "[recipe $(date +%H:%M:%S)] $*"; }
+complete() { [ -f "$1/meta/info.json" ] && [ -f "$1/object_masks.npz" ]; }  # a finished recording
 
 # Clean demonstrations: EPS per skill (seeds from 100000) plus STACK_EPS more stack episodes
 # (seeds from 900000; stack is the longest skill and the one policies solve least).
 data_dirs=("$W/demos" "$W/demos_stack")
-[ -f "$W/demos/meta/info.json" ] && [ -f "$W/demos/object_masks.npz" ] || {
+complete "$W/demos" || {
   log "demos"; $CV data langswitch --episodes-per-skill "$EPS" --seed-start 100000 --object-masks --workers "$WORKERS" --out "$W/demos"; }
-[ -f "$W/demos_stack/meta/info.json" ] && [ -f "$W/demos_stack/object_masks.npz" ] || {
+complete "$W/demos_stack" || {
   log "stack demos"; $CV data langswitch --skills stack --episodes-per-skill "$STACK_EPS" --seed-start 900000 --object-masks --workers "$WORKERS" --out "$W/demos_stack"; }
 
 train_round() {  # train_round R STEPS INIT
@@ -53,7 +54,7 @@ for r in $(seq 0 "$ROUNDS"); do
     tk="$W/takeover_r$r"
     data_dirs+=("$tk")
     [ "$r" -lt "$FROM_ROUND" ] && continue
-    [ -f "$tk/meta/info.json" ] && [ -f "$tk/object_masks.npz" ] || {
+    complete "$tk" || {
       log "takeover round $r from round $((r - 1))"
       $CV data langswitch --episodes-per-skill "$TK_EPS" --seed-start $((100000 + 100000 * r)) --object-masks \
         --takeover-policy "$W/minivla_r$((r - 1))" --workers "$WORKERS" --out "$tk"; }

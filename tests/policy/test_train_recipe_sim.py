@@ -31,6 +31,7 @@ def test_recipe_records_trains_takes_over_evaluates_and_resumes(tmp_path):
     assert load_dataset(work / "takeover_r1").num_episodes == 5
     for d in ("demos", "demos_stack", "takeover_r1"):
         assert (work / d / "object_masks.npz").is_file(), d
+
     def sources(d):
         return [json.loads(x)["extra"] for x in (work / d / "meta/corevla_sources.jsonl").read_text().splitlines()]
 
