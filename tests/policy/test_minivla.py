@@ -187,6 +187,28 @@ def test_sample_k_of_a_batch_equals_the_kth_draw(policy, frames):
     np.testing.assert_allclose(eight.latent[:1], one.latent, atol=1e-5)
 
 
+
+def test_expert_kv_buffer_equals_joint_attention_over_the_concatenation(policy):
+    """The expert writes each pass's chunk keys/values into the tail of a buffer whose
+    prefix part is filled once per query; reused over passes it must give exactly the
+    attention over [prefix KV ; this pass's chunk KV] (pi0's joint attention)."""
+    blk = policy.model.expert_blocks[0]
+    g = torch.Generator().manual_seed(3)
+    prefix = torch.randn(1, 20, policy.cfg.prefix_width, generator=g)
+    kv = blk.cache(prefix, 3, 16)
+    pk, pv = blk.prefix_kv(prefix).view(1, 20, 2, blk.h, blk.d).permute(2, 0, 3, 1, 4)
+    with torch.no_grad():
+        for _ in range(2):  # the second pass overwrites the first pass's chunk slots
+            x = torch.randn(3, 16, policy.cfg.expert_width, generator=g)
+            q, k, v = blk.qkv(blk.ln1(x)).view(3, 16, 3, blk.h, blk.d).permute(2, 0, 3, 1, 4)
+            keys, values = torch.cat([pk.expand(3, -1, -1, -1), k], 2), torch.cat([pv.expand(3, -1, -1, -1), v], 2)
+            y = torch.nn.functional.scaled_dot_product_attention(q, keys, values)
+            y = x + blk.o(y.transpose(1, 2).reshape(3, 16, -1))
+            want = y + blk.mlp(blk.ln2(y))
+            torch.testing.assert_close(blk(x, kv, None), want, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="fewer than the chunk"):
+        blk(torch.randn(3, 16, policy.cfg.expert_width), blk.cache(prefix[:, :5], 3, 0), None)
+
 def test_bad_inputs_get_clear_errors(policy, frames):
     o = obs_of(frames, 0)
     with pytest.raises(ValueError, match="wrist"):

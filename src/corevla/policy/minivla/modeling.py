@@ -87,23 +87,31 @@ class ExpertBlock(nn.Module):
         self.ln2 = nn.LayerNorm(w)
         self.mlp = _MLP(w, cfg.mlp_ratio)
 
-    def cache(self, prefix: torch.Tensor, samples: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Final prefix tokens [B,P,Wp] -> keys, values [B*K,h,P,d] (pi0's KV cache),
-        repeated for the K samples of each prefix (sample-major within a prefix)."""
+    def cache(self, prefix: torch.Tensor, samples: int, chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Final prefix tokens [B,P,Wp] -> joint key and value buffers [B*K,h,P+chunk,d] (pi0's
+        KV cache): the prefix part, repeated for the K samples of each prefix (sample-major
+        within a prefix), is filled once per query; :meth:`forward` writes each pass's chunk
+        keys and values into the last ``chunk`` slots, so the prefix is never copied again."""
         b, p, _ = prefix.shape
         k, v = self.prefix_kv(prefix).view(b, p, 2, self.h, self.d).permute(2, 0, 3, 1, 4)
-        if samples > 1:
-            k = k[:, None].expand(b, samples, self.h, p, self.d).reshape(b * samples, self.h, p, self.d)
-            v = v[:, None].expand(b, samples, self.h, p, self.d).reshape(b * samples, self.h, p, self.d)
-        return k.contiguous(), v.contiguous()
+        bufs = []
+        for t in (k, v):
+            buf = t.new_empty(b, samples, self.h, p + chunk, self.d)
+            buf[:, :, :, :p] = t[:, None]
+            bufs.append(buf.view(b * samples, self.h, p + chunk, self.d))
+        return bufs[0], bufs[1]
 
     def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], mask: torch.Tensor | None) -> torch.Tensor:
-        """x [B*K,H,W] chunk tokens; kv from :meth:`cache`; mask [B*K,1,1,P+H] additive or None."""
+        """x [B*K,H,W] chunk tokens; kv from :meth:`cache` (its chunk slots are overwritten);
+        mask [B*K,1,1,P+H] additive or None."""
         n, hl, _ = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(n, hl, 3, self.h, self.d).permute(2, 0, 3, 1, 4)
-        k = torch.cat([kv[0], k], dim=2)
-        v = torch.cat([kv[1], v], dim=2)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        keys, values = kv
+        if keys.shape[2] < hl:
+            raise ValueError(f"key/value buffer holds {keys.shape[2]} tokens, fewer than the chunk's {hl}")
+        keys[:, :, -hl:] = k
+        values[:, :, -hl:] = v
+        y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
         x = x + self.o(y.transpose(1, 2).reshape(n, hl, self.h * self.d))
         return x + self.mlp(self.ln2(x))
 
@@ -367,9 +375,10 @@ class MiniVLA(nn.Module):
         text_kp = kp[:, :, : self.cfg.keypoint_heads].flatten(1)
         return self.keypoint_subgoal_head(torch.cat([text_kp, state], dim=-1))
 
-    def prefix_cache(self, prefix: torch.Tensor, samples: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per-expert-layer prefix keys/values [B*K,h,P,d], computed once per query."""
-        return [blk.cache(prefix, samples) for blk in self.expert_blocks]
+    def prefix_cache(self, prefix: torch.Tensor, samples: int, chunk: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per-expert-layer joint key/value buffers [B*K,h,P+chunk,d], the prefix part
+        computed once per query (:meth:`ExpertBlock.cache`)."""
+        return [blk.cache(prefix, samples, chunk) for blk in self.expert_blocks]
 
     def expert_condition(self, prefix: torch.Tensor, samples: int) -> torch.Tensor | None:
         """The final state token projected to the expert width [B*K, D] (``state_token_to_expert``):
@@ -411,7 +420,7 @@ class MiniVLA(nn.Module):
         steps = self.cfg.euler_steps
         dt = -1.0 / steps
         b, n, hl, ad = noise.shape
-        kv = self.prefix_cache(prefix, n)
+        kv = self.prefix_cache(prefix, n, hl)
         cond = self.expert_condition(prefix, n)
         mask = suffix_mask(bias, n, hl)
         x = noise.reshape(b * n, hl, ad)
@@ -434,7 +443,7 @@ class MiniVLA(nn.Module):
 
         prefix from :meth:`embed_prefix`; target a and noise eps [B,H,A]; tau [B]."""
         x_tau = tau[:, None, None] * noise + (1 - tau[:, None, None]) * target
-        kv = self.prefix_cache(prefix, 1)
+        kv = self.prefix_cache(prefix, 1, target.shape[1])
         cond = self.expert_condition(prefix, 1)
         v, _ = self.velocity(x_tau, tau, kv, suffix_mask(bias, 1, target.shape[1]), cond)
         return F.mse_loss(v, noise - target)
