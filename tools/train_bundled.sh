@@ -43,9 +43,10 @@ train_round() {  # train_round R STEPS INIT
   log "train round $1 ($2 steps${3:+, from $3}) on ${data_dirs[*]}"
   $CV train --data "${data_dirs[@]}" --out "$out" --steps "$2" --ckpt-every 500 --threads "$WORKERS" \
     --warmup-steps "$([ -n "$3" ] && echo 100 || echo 500)" --object-masks auto "${init[@]}"
-  for s in 2000 $((2000 + EVAL_EPS)); do
-    [ -f "$W/eval_r$1_$s/summary.md" ] || $CV eval --policy "$out" --skills "$SKILLS" --episodes "$EVAL_EPS" \
-      --seed-start "$s" --validity static --workers "$WORKERS" --out "$W/eval_r$1_$s"
+  for s in 2000 $((2000 + EVAL_EPS)); do  # keyed on the step count: training on gives a new eval
+    local ev="$W/eval_r$1_n$2_$s"
+    [ -f "$ev/summary.md" ] || $CV eval --policy "$out" --skills "$SKILLS" --episodes "$EVAL_EPS" \
+      --seed-start "$s" --validity static --workers "$WORKERS" --out "$ev"
   done
 }
 

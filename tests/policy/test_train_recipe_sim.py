@@ -40,8 +40,8 @@ def test_recipe_records_trains_takes_over_evaluates_and_resumes(tmp_path):
     assert {s["takeover_policy"] for s in sources("takeover_r1")} == {load_policy(work / "minivla_r0").metadata.name}
     for r in (0, 1):
         assert (work / f"minivla_r{r}" / "model.safetensors").is_file()
-        for s in (2000, 2001):
-            assert "pick" in (work / f"eval_r{r}_{s}" / "summary.md").read_text()
+        for s in (2000, 2001):  # quick evals are keyed on the round's step count (2)
+            assert "pick" in (work / f"eval_r{r}_n2_{s}" / "summary.md").read_text()
     # round 1 trained on all three sources, warm-started from round 0
     assert "takeover_r1" in run.stdout and "from " + str(work / "minivla_r0") in run.stdout
     # a rerun finds every stage complete: nothing is recorded or trained again

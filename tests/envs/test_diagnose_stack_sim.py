@@ -1,0 +1,27 @@
+"""tools/diagnose_stack.py on the scripted expert: roles and stages come out as the expert builds them."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.sim
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_expert_stack_is_b_first_then_t_and_succeeds(tmp_path):
+    out = tmp_path / "stack.jsonl"
+    run = subprocess.run([sys.executable, str(ROOT / "tools" / "diagnose_stack.py"), "--policy", "expert",
+                          "--seeds", "2000-2000", "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    (row,) = [json.loads(x) for x in out.read_text().splitlines()]
+    assert row["success"] and row["stage"] == "success"
+    seq = row["grasp_sequence"]
+    assert seq[0] == "B" and "T" in seq and "A" not in seq  # the expert moves B beside A, then T onto the pair
+    last_b = [r for r in row["releases"] if r["cube"] == "B"][-1]
+    assert 3.8 <= last_b["base_sep_cm"] <= 5.5
+    assert row["releases"][-1]["cube"] == "T" and row["releases"][-1]["top_off_cm"] <= 1.5
+    assert "stage reached:" in run.stdout and "first grasp: B 1" in run.stdout
