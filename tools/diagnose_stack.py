@@ -1,7 +1,7 @@
 """Where a policy's No-Switch stack episodes fail, stage by stage (issue 3 diagnosis).
 
 The expert builds the pyramid "stack T on top of A and B" in two pick-and-places: base
-B beside A (centres 4.0-5.5 cm apart, skills.STACK_BASE_SEP), then T onto their midpoint
+B beside A (centres 3.8-5.5 cm apart, skills.STACK_BASE_SEP), then T onto their midpoint
 (within 1.5 cm, at three half-sizes). For each episode this prints the sequence of cubes
 grasped (by role: B, T, A or an unnamed cube x), the base separation wherever B was
 released, the top cube's offset from the bases' midpoint at its last release, and the
@@ -25,7 +25,10 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", default="2000-2007", help="first-last (inclusive)")
     ap.add_argument("--out", default=None, help="also write one JSON line per episode here")
     args = ap.parse_args(argv)
-    first, last = (int(s) for s in args.seeds.split("-"))
+    try:
+        first, last = (int(s) for s in args.seeds.split("-"))
+    except ValueError:
+        ap.error(f"--seeds must be FIRST-LAST, e.g. 2000-2007, got {args.seeds!r}")
 
     import torch
 
@@ -56,13 +59,13 @@ def main(argv=None) -> None:
             now = g[0] if g else None
             if now != held[0]:
                 if held[0] is not None:  # released
-                    a, b = v.idx(ins.base[0]), v.idx(ins.base[1])
+                    t, a, b = v.idx(ins.color), v.idx(ins.base[0]), v.idx(ins.base[1])
                     mid = (v.cube_pos[a, :2] + v.cube_pos[b, :2]) / 2
                     trace["releases"].append(dict(
                         step=step, cube=role.get(held[0], "x"),
                         base_sep_cm=round(100 * float(np.linalg.norm(v.cube_pos[a, :2] - v.cube_pos[b, :2])), 2),
-                        top_off_cm=round(100 * float(np.linalg.norm(v.cube_pos[role_idx(role, "T"), :2] - mid)), 2),
-                        top_z_half=round(float(v.cube_pos[role_idx(role, "T"), 2] / L.CUBE_HALF), 2),
+                        top_off_cm=round(100 * float(np.linalg.norm(v.cube_pos[t, :2] - mid)), 2),
+                        top_z_half=round(float(v.cube_pos[t, 2] / L.CUBE_HALF), 2),
                     ))
                 if now is not None:
                     trace["grasps"].append(dict(step=step, cube=role.get(now, "x")))
@@ -95,16 +98,12 @@ def main(argv=None) -> None:
     env.close()
     stages = ["none grasped", "wrong cube first", "B grasped", "B placed", "T grasped", "T on the pair", "success"]
     print("stage reached: " + ", ".join(f"{s} {sum(r['stage'] == s for r in rows)}" for s in stages))
-    print(f"first grasp: " + ", ".join(f"{c} {sum(r['grasp_sequence'][:1] == c for r in rows)}" for c in "BTAx")
+    print("first grasp: " + ", ".join(f"{c} {sum(r['grasp_sequence'][:1] == c for r in rows)}" for c in "BTAx")
           + f", none {sum(not r['grasp_sequence'] for r in rows)}  (expected B)")
     if args.out:
         with open(args.out, "w") as f:
             for r in rows:
                 f.write(json.dumps(r) + "\n")
-
-
-def role_idx(role: dict, name: str) -> int:
-    return next(i for i, r in role.items() if r == name)
 
 
 if __name__ == "__main__":

@@ -187,7 +187,6 @@ def test_sample_k_of_a_batch_equals_the_kth_draw(policy, frames):
     np.testing.assert_allclose(eight.latent[:1], one.latent, atol=1e-5)
 
 
-
 def test_expert_kv_buffer_equals_joint_attention_over_the_concatenation(policy):
     """The expert writes each pass's chunk keys/values into the tail of a buffer whose
     prefix part is filled once per query; reused over passes it must give exactly the
@@ -208,6 +207,7 @@ def test_expert_kv_buffer_equals_joint_attention_over_the_concatenation(policy):
             torch.testing.assert_close(blk(x, kv, None), want, atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="fewer than the chunk"):
         blk(torch.randn(3, 16, policy.cfg.expert_width), blk.cache(prefix[:, :5], 3, 0), None)
+
 
 def test_bad_inputs_get_clear_errors(policy, frames):
     o = obs_of(frames, 0)
