@@ -54,12 +54,12 @@ def main(argv=None) -> None:
 
         def on_step(env, step, trace=trace, held=held, ins=ins):
             v = env.view()
-            role = {v.idx(ins.color): "T", v.idx(ins.base[0]): "A", v.idx(ins.base[1]): "B"}
+            t, a, b = v.idx(ins.color), v.idx(ins.base[0]), v.idx(ins.base[1])
+            role = {t: "T", a: "A", b: "B"}
             g = [i for i in range(len(v.colors)) if v.grasped[i]]
             now = g[0] if g else None
             if now != held[0]:
                 if held[0] is not None:  # released
-                    t, a, b = v.idx(ins.color), v.idx(ins.base[0]), v.idx(ins.base[1])
                     mid = (v.cube_pos[a, :2] + v.cube_pos[b, :2]) / 2
                     trace["releases"].append(dict(
                         step=step, cube=role.get(held[0], "x"),
