@@ -621,3 +621,23 @@ def test_object_mask_files_per_source(tmp_path):
     assert _mask_files(["auto"], [str(a), str(b)]) == [None, str(b / "object_masks.npz")]
     assert _mask_files(["m.npz", "-"], [str(a), str(b)]) == ["m.npz", None]
     assert _mask_files(None, [str(a)]) is None
+
+
+def test_expert_attention_benchmark_rewrites_agree_with_the_fused_kernel(capsys):
+    """benchmarks/bench_expert_attention.py: its three prefix-sharing rewrites of the expert's
+    joint attention agree with the fused kernel (it exits otherwise) and each gets a time."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_expert_attention.py"
+    spec = importlib.util.spec_from_file_location("bench_expert_attention", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    threads = torch.get_num_threads()
+    try:
+        mod.main(["--samples", "3", "--prefix", "40", "--calls", "2", "--rounds", "1"])
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    for name in ("fused_repeated", "fused_masked", "matmul_masked", "split_prefix_chunk"):
+        assert f"  {name}" in out and " us " in out.split(name)[1].splitlines()[0]
