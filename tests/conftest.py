@@ -1,6 +1,11 @@
 """Shared fixtures. Real-simulator fixtures are module-scoped: one ManiSkill env per module."""
 
+import importlib.util
 import os
+import sys
+from pathlib import Path
+
+import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -10,3 +15,22 @@ try:
     torch.set_num_threads(1)
 except ImportError:  # pragma: no cover
     pass
+
+_BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load_benchmark(name: str):
+    """``benchmarks/NAME.py`` as a module, loaded once and registered in ``sys.modules``
+    (dataclasses, and benchmarks that import a sibling, look it up there)."""
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, _BENCHMARKS / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+@pytest.fixture
+def load_benchmark():
+    """A benchmark script as a module: ``load_benchmark("bench_detection")``."""
+    return _load_benchmark

@@ -446,23 +446,18 @@ def test_plot_writes_png(world, tmp_path):
     assert img.shape[0] > 300 and img.shape[1] > 600
 
 
-def test_detection_benchmark_script_on_recorded_latents(tmp_path):
+def test_detection_benchmark_script_on_recorded_latents(tmp_path, load_benchmark):
     """benchmarks/bench_detection.py on an eval folder in the --record-latents layout:
     unswitched episodes drawn like the bank's never trigger; switched episodes whose
     latents leave the distribution at the switch trigger with a small delay."""
-    import importlib.util
     import json
-    from pathlib import Path
 
     import numpy as np
 
     from corevla.config import CoReConfig
     from corevla.detect import fit_bank
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_detection.py"
-    spec = importlib.util.spec_from_file_location("bench_detection", path)
-    bd = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bd)
+    bd = load_benchmark("bench_detection")
 
     rng = np.random.default_rng(0)
     d, k = 16, 8

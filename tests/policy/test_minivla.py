@@ -623,16 +623,10 @@ def test_object_mask_files_per_source(tmp_path):
     assert _mask_files(None, [str(a)]) is None
 
 
-def test_expert_attention_benchmark_rewrites_agree_with_the_fused_kernel(capsys):
+def test_expert_attention_benchmark_rewrites_agree_with_the_fused_kernel(capsys, load_benchmark):
     """benchmarks/bench_expert_attention.py: its three prefix-sharing rewrites of the expert's
     joint attention agree with the fused kernel (it exits otherwise) and each gets a time."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_expert_attention.py"
-    spec = importlib.util.spec_from_file_location("bench_expert_attention", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("bench_expert_attention")
     threads = torch.get_num_threads()
     try:
         mod.main(["--samples", "3", "--prefix", "40", "--calls", "2", "--rounds", "1"])

@@ -250,15 +250,9 @@ def test_main_rejects_unknown_policy(capsys):
         main(["--policy", "no-such-policy", "--port", "0"])
 
 
-def test_fuzz_fast():
+def test_fuzz_fast(load_benchmark):
     """A shorter run of benchmarks/fuzz_server.py: every payload answered, server intact."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "fuzz_server.py"
-    spec = importlib.util.spec_from_file_location("fuzz_server", path)
-    fuzz = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fuzz)
+    fuzz = load_benchmark("fuzz_server")
     r = fuzz.run_fuzz(150, seed=1, progress=False)
     assert r["crashes"] == 0 and r["unclear"] == 0 and r["gaps"] == 0, r["failures"]
     assert not r["failures"], r["failures"]

@@ -6,28 +6,25 @@ then 3 imagined states (held, moved, held) compared with the simulator's render 
 same state. The full benchmark (>= 50 states) is the script itself.
 """
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_synth_fidelity.py"
+
+@pytest.fixture
+def b(load_benchmark):
+    return load_benchmark("bench_synth_fidelity")
 
 
-def _bench():
-    if "bench_synth_fidelity" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("bench_synth_fidelity", BENCH)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = mod  # dataclasses look their module up while the file executes
-        spec.loader.exec_module(mod)
-    return sys.modules["bench_synth_fidelity"]
+@pytest.fixture
+def rb(b, load_benchmark):
+    # b is registered first: the rollout benchmark imports it
+    return load_benchmark("bench_rollout_fidelity")
 
 
-def test_masked_metrics_and_changed_mask():
-    b = _bench()
+def test_masked_metrics_and_changed_mask(b):
     a = np.full((8, 8, 3), 100, np.uint8)
     m = np.zeros((8, 8), bool)
     m[:4] = True
@@ -55,9 +52,8 @@ def test_masked_metrics_and_changed_mask():
 
 
 @pytest.mark.sim
-def test_fidelity_three_states(tmp_path):
+def test_fidelity_three_states(tmp_path, b):
     pytest.importorskip("corevla.envs.langswitch.env")
-    b = _bench()
     s = b.run(tmp_path, anchors=1, n_states=3, seed_start=9, figure_states=1, quiet=True)
     assert s["anchors"] == 1 and s["states"] == 3 and s["complete"]
     recs = [json.loads(x) for x in (tmp_path / "states.jsonl").read_text().splitlines()]
@@ -80,23 +76,8 @@ def test_fidelity_three_states(tmp_path):
     assert saved["views"]["base"]["psnr_all"]["median"] == pytest.approx(base["psnr_all"]["median"])
 
 
-ROLLOUT_BENCH = BENCH.with_name("bench_rollout_fidelity.py")
-
-
-def _rollout_bench():
-    _bench()  # registers bench_synth_fidelity, which the rollout benchmark imports
-    if "bench_rollout_fidelity" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("bench_rollout_fidelity", ROLLOUT_BENCH)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules["bench_rollout_fidelity"]
-
-
-def test_endpoint_divergence_aligns_at_the_shorter_rollout():
+def test_endpoint_divergence_aligns_at_the_shorter_rollout(rb):
     from corevla.imagine import Rollout
-
-    rb = _rollout_bench()
 
     def ro(points):
         return Rollout([np.r_[p, np.zeros(4)] for p in points], len(points) - 1, np.zeros((0, 7)), "cap", None, 1)
@@ -110,10 +91,9 @@ def test_endpoint_divergence_aligns_at_the_shorter_rollout():
 
 
 @pytest.mark.sim
-def test_rollout_fidelity_one_anchor(tmp_path):
+def test_rollout_fidelity_one_anchor(tmp_path, rb):
     pytest.importorskip("corevla.envs.langswitch.env")
-    rb = _rollout_bench()
-    s = rb.run(tmp_path, f"{ROLLOUT_BENCH}:untrained_minivla", anchors=1, seed_start=1, quiet=True)
+    s = rb.run(tmp_path, f"{rb.__file__}:untrained_minivla", anchors=1, seed_start=1, quiet=True)
     assert s["anchors"] == 1 and s["complete"] and "untrained" in s["policy"]
     rec = [json.loads(x) for x in (tmp_path / "anchors.jsonl").read_text().splitlines()][-1]
     assert rec["valid"] and rec["pair"] == "push-push"
