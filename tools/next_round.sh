@@ -11,7 +11,9 @@
 # Measured on the 2-vCPU AMD EPYC VM (session 12, round 3): takeover round 36 min, 40 demos
 # per skill 18 min, frozen features of both 30 min, 3000 steps 43 min, quick eval 6 min.
 #   bash tools/next_round.sh CKPT R [WORK_DIR]      (default WORK_DIR /root/corevla-data)
-# TK_EPS (60), DEMO_EPS (40), STEPS (3000), WORKERS (2), EVAL_EPS (8)
+# TK_EPS (60), DEMO_EPS (40), STEPS (3000), WORKERS (2), EVAL_EPS (8),
+# EXTRA_DATA (space-separated finished datasets trained on as well, e.g. earlier rounds'
+# takeover data still on this machine: DAgger aggregates every round's corrections)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -ge 2 ] || { echo "usage: bash tools/next_round.sh CKPT R [WORK_DIR]  (CKPT: the round R-1 checkpoint)" >&2; exit 2; }
@@ -19,10 +21,12 @@ CKPT=$1; R=$2; W=${3:-/root/corevla-data}
 [ -f "$CKPT/model.safetensors" ] || [ -f "$CKPT" ] || { echo "no checkpoint at $CKPT (want a directory with model.safetensors)" >&2; exit 2; }
 [[ "$R" =~ ^[1-9][0-9]*$ ]] || { echo "R must be a round number >= 1, got '$R'" >&2; exit 2; }
 TK_EPS=${TK_EPS:-60}; DEMO_EPS=${DEMO_EPS:-40}; STEPS=${STEPS:-3000}; WORKERS=${WORKERS:-2}; EVAL_EPS=${EVAL_EPS:-8}
+read -r -a EXTRA <<< "${EXTRA_DATA:-}"
 CV=.venv/bin/corevla
 SKILLS=pick,push,pull,place,stack
 log() { echo "[next_round $(date +%H:%M:%S)] $*"; }
 complete() { [ -f "$1/meta/info.json" ] && [ -f "$1/object_masks.npz" ]; }
+for d in "${EXTRA[@]}"; do complete "$d" || { echo "EXTRA_DATA: $d is not a finished dataset (want meta/info.json and object_masks.npz)" >&2; exit 2; }; done
 mkdir -p "$W/cache"
 tk="$W/takeover_r$R"; demos="$W/demos$DEMO_EPS"; out="$W/minivla_r$R"
 complete "$tk" || { log "takeover round $R from $CKPT"
@@ -32,7 +36,7 @@ complete "$demos" || { log "clean demos ($DEMO_EPS per skill)"
   $CV data langswitch --episodes-per-skill "$DEMO_EPS" --seed-start 100000 --object-masks --workers "$WORKERS" --out "$demos"; }
 mkdir -p "$out"; [ -e "$out/cache" ] || ln -s ../cache "$out/cache"
 log "train round $R ($STEPS steps from $CKPT)"
-$CV train --data "$demos" "$tk" --out "$out" --steps "$STEPS" --ckpt-every 500 --threads "$WORKERS" \
+$CV train --data "$demos" "$tk" "${EXTRA[@]}" --out "$out" --steps "$STEPS" --ckpt-every 500 --threads "$WORKERS" \
   --warmup-steps 100 --object-masks auto --init-from "$CKPT"
 for s in 2000 $((2000 + EVAL_EPS)); do
   ev="$W/eval_r${R}_n${STEPS}_$s"

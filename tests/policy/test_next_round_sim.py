@@ -12,8 +12,8 @@ SCRIPT = ROOT / "tools" / "next_round.sh"
 CKPT = ROOT / "checkpoints" / "minivla_r2_s11"
 
 
-def _round(*args: str, timeout: int = 1800) -> subprocess.CompletedProcess:
-    env = dict(os.environ, TK_EPS="1", DEMO_EPS="1", STEPS="2", EVAL_EPS="1", WORKERS="1")
+def _round(*args: str, timeout: int = 1800, **extra_env: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, TK_EPS="1", DEMO_EPS="1", STEPS="2", EVAL_EPS="1", WORKERS="1", **extra_env)
     return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=timeout)
 
 
@@ -27,6 +27,16 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, args, says):
     run = _round(*args, str(tmp_path / "w")) if len(args) == 2 else _round(*args)
     assert run.returncode == 2
     assert says in run.stderr
+    assert not (tmp_path / "w").exists()
+
+
+def test_extra_data_that_is_not_a_finished_dataset_is_refused_before_any_work(tmp_path):
+    half = tmp_path / "half"  # an interrupted recording: meta but no object masks yet
+    (half / "meta").mkdir(parents=True)
+    (half / "meta" / "info.json").write_text("{}")
+    run = _round(str(CKPT), "3", str(tmp_path / "w"), EXTRA_DATA=f"{half} {tmp_path / 'missing'}")
+    assert run.returncode == 2
+    assert f"EXTRA_DATA: {half} is not a finished dataset" in run.stderr
     assert not (tmp_path / "w").exists()
 
 
