@@ -23,24 +23,12 @@ CKPT=$1; R=$2; W=${3:-/root/corevla-data}
 TK_EPS=${TK_EPS:-60}; DEMO_EPS=${DEMO_EPS:-40}; STEPS=${STEPS:-3000}; WORKERS=${WORKERS:-2}; EVAL_EPS=${EVAL_EPS:-8}
 read -r -a EXTRA <<< "${EXTRA_DATA:-}"
 CV=.venv/bin/corevla
-SKILLS=pick,push,pull,place,stack
 log() { echo "[next_round $(date +%H:%M:%S)] $*"; }
-complete() { [ -f "$1/meta/info.json" ] && [ -f "$1/object_masks.npz" ]; }
+source tools/round_lib.sh
 for d in "${EXTRA[@]}"; do complete "$d" || { echo "EXTRA_DATA: $d is not a finished dataset (want meta/info.json and object_masks.npz)" >&2; exit 2; }; done
 mkdir -p "$W/cache"
-tk="$W/takeover_r$R"; demos="$W/demos$DEMO_EPS"; out="$W/minivla_r$R"
-complete "$tk" || { log "takeover round $R from $CKPT"
-  $CV data langswitch --episodes-per-skill "$TK_EPS" --seed-start $((100000 + 100000 * R)) --object-masks \
-    --takeover-policy "$CKPT" --workers "$WORKERS" --out "$tk"; }
-complete "$demos" || { log "clean demos ($DEMO_EPS per skill)"
-  $CV data langswitch --episodes-per-skill "$DEMO_EPS" --seed-start 100000 --object-masks --workers "$WORKERS" --out "$demos"; }
-mkdir -p "$out"; [ -e "$out/cache" ] || ln -s ../cache "$out/cache"
-log "train round $R ($STEPS steps from $CKPT)"
-$CV train --data "$demos" "$tk" "${EXTRA[@]}" --out "$out" --steps "$STEPS" --ckpt-every 500 --threads "$WORKERS" \
-  --warmup-steps 100 --object-masks auto --init-from "$CKPT"
-for s in 2000 $((2000 + EVAL_EPS)); do
-  ev="$W/eval_r${R}_n${STEPS}_$s"
-  [ -f "$ev/summary.md" ] || $CV eval --policy "$out" --skills "$SKILLS" --episodes "$EVAL_EPS" \
-    --seed-start "$s" --validity static --workers "$WORKERS" --out "$ev"
-done
-log "done: $out (quick evals: $W/eval_r${R}_n${STEPS}_*/summary.md)"
+tk="$W/takeover_r$R"; demos="$W/demos$DEMO_EPS"
+record_takeover "$R" "$CKPT" "$tk"
+record_demos "clean demos ($DEMO_EPS per skill)" "$demos" "$DEMO_EPS" 100000
+train_and_eval "$R" "$STEPS" "$CKPT" "$demos" "$tk" "${EXTRA[@]}"
+log "done: $W/minivla_r$R (quick evals: $W/eval_r${R}_n${STEPS}_*/summary.md)"

@@ -23,46 +23,26 @@ FROM_ROUND=${FROM_ROUND:-0}
 WORKERS=${WORKERS:-2}
 EPS=${EPS:-100}; STACK_EPS=${STACK_EPS:-100}; TK_EPS=${TK_EPS:-60}; EVAL_EPS=${EVAL_EPS:-8}
 CV=.venv/bin/corevla
-SKILLS=pick,push,pull,place,stack
-mkdir -p "$W/cache"
 log() { echo "[recipe $(date +%H:%M:%S)] $*"; }
-complete() { [ -f "$1/meta/info.json" ] && [ -f "$1/object_masks.npz" ]; }  # a finished recording
+source tools/round_lib.sh
+mkdir -p "$W/cache"
 
 # Clean demonstrations: EPS per skill (seeds from 100000) plus STACK_EPS more stack episodes
 # (seeds from 900000; stack is the longest skill and the one policies solve least).
 data_dirs=("$W/demos" "$W/demos_stack")
-complete "$W/demos" || {
-  log "demos"; $CV data langswitch --episodes-per-skill "$EPS" --seed-start 100000 --object-masks --workers "$WORKERS" --out "$W/demos"; }
-complete "$W/demos_stack" || {
-  log "stack demos"; $CV data langswitch --skills stack --episodes-per-skill "$STACK_EPS" --seed-start 900000 --object-masks --workers "$WORKERS" --out "$W/demos_stack"; }
-
-train_round() {  # train_round R STEPS INIT
-  local out="$W/minivla_r$1"
-  mkdir -p "$out"; [ -e "$out/cache" ] || ln -s ../cache "$out/cache"
-  local init=(); [ -n "$3" ] && init=(--init-from "$3")
-  log "train round $1 ($2 steps${3:+, from $3}) on ${data_dirs[*]}"
-  $CV train --data "${data_dirs[@]}" --out "$out" --steps "$2" --ckpt-every 500 --threads "$WORKERS" \
-    --warmup-steps "$([ -n "$3" ] && echo 100 || echo 500)" --object-masks auto "${init[@]}"
-  for s in 2000 $((2000 + EVAL_EPS)); do  # keyed on the step count: training on gives a new eval
-    local ev="$W/eval_r$1_n$2_$s"
-    [ -f "$ev/summary.md" ] || $CV eval --policy "$out" --skills "$SKILLS" --episodes "$EVAL_EPS" \
-      --seed-start "$s" --validity static --workers "$WORKERS" --out "$ev"
-  done
-}
+record_demos demos "$W/demos" "$EPS" 100000
+record_demos "stack demos" "$W/demos_stack" "$STACK_EPS" 900000 --skills stack
 
 for r in $(seq 0 "$ROUNDS"); do
   if [ "$r" -gt 0 ]; then
     tk="$W/takeover_r$r"
     data_dirs+=("$tk")
     [ "$r" -lt "$FROM_ROUND" ] && continue
-    complete "$tk" || {
-      log "takeover round $r from round $((r - 1))"
-      $CV data langswitch --episodes-per-skill "$TK_EPS" --seed-start $((100000 + 100000 * r)) --object-masks \
-        --takeover-policy "$W/minivla_r$((r - 1))" --workers "$WORKERS" --out "$tk"; }
-    train_round "$r" "$STEPS" "$W/minivla_r$((r - 1))"
+    record_takeover "$r" "$W/minivla_r$((r - 1))" "$tk"
+    train_and_eval "$r" "$STEPS" "$W/minivla_r$((r - 1))" "${data_dirs[@]}"
   else
     [ "$FROM_ROUND" -gt 0 ] && continue
-    train_round 0 "$STEPS0" "${INIT:-}"
+    train_and_eval 0 "$STEPS0" "${INIT:-}" "${data_dirs[@]}"
   fi
 done
 log "done: $W (quick evals: $W/eval_r*/)"
