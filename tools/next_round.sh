@@ -10,6 +10,8 @@
 # per skill at seeds 2000 and 2008). Every stage resumes after an interruption.
 # Measured on the 2-vCPU AMD EPYC VM (session 12, round 3): takeover round 36 min, 40 demos
 # per skill 18 min, frozen features of both 30 min, 3000 steps 43 min, quick eval 6 min.
+# Session 15 (round 4): takeover 43 min (an eval beside it), demos 20.5 min, features 24 min,
+# 3000 steps 39 min, quick eval 4.5 min.
 #   bash tools/next_round.sh CKPT R [WORK_DIR]      (default WORK_DIR /root/corevla-data)
 # TK_EPS (60), DEMO_EPS (40), STEPS (3000), WORKERS (2), EVAL_EPS (8),
 # EXTRA_DATA (space-separated finished datasets trained on as well, e.g. earlier rounds'
