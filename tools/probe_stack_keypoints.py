@@ -1,44 +1,84 @@
 """Where a checkpoint's slot-0 instruction keypoint falls at frame 0 of stack episodes (issue 3 diagnosis).
 
-Slot 0 is trained (object-mask loss) on the cube the expert handles at that frame: for a
-pyramid, base B first. For each seed this prints which of T (top, the first colour word),
-A and B the slot-0 soft-argmax is nearest to in each camera, with the distances in the
-heatmap's [-1, 1] coordinates.
+Slot 0 is trained (object-mask loss, docs/minivla.md) on the cube the expert handles at
+that frame: for a pyramid "T on top of A and B", base B first. For each seed this prints,
+per camera, which of T (the first colour word), A and B the slot-0 soft-argmax is nearest
+to, with the distances in the heatmap's [-1, 1] image coordinates, and a tally.
 
-    .venv/bin/python tools/probe_stack_keypoints.py [CKPT] [FIRST-LAST]
+    .venv/bin/python tools/probe_stack_keypoints.py --policy CKPT [--seeds 2000-2007] [--out F.jsonl]
 """
-import sys
 
-import numpy as np, torch
-torch.set_num_threads(1)
-from corevla.policy.minivla.weights import load_policy
-from corevla.policy.minivla.encoders import images_tensor
-from corevla.envs.langswitch.env import LangSwitchEnv
-from corevla.envs.langswitch.pairs import load_min_completion, make_spec
-ckpt = sys.argv[1] if len(sys.argv) > 1 else "checkpoints/minivla_r4_s15"
-first, last = (int(x) for x in (sys.argv[2] if len(sys.argv) > 2 else "2000-2007").split("-"))
-pol = load_policy(ckpt); cfg = pol.cfg
-env = LangSwitchEnv(camera_size=128); m = load_min_completion("expert")
-print("image keys", cfg.image_keys)
-for seed in range(first, last + 1):
-    spec = make_spec(seed, "stack", None, m); ins = spec.old
-    env.reset(seed, ins); obs = env.observe(with_frames=True)
-    with torch.inference_mode():
-        vis = pol.vision(images_tensor(obs.images, cfg))[None]
-        txt = pol.text(ins.text)[None]
-        s = torch.from_numpy(np.asarray(obs.state, np.float32))[None]
-        _, _, aux = pol.model.embed_prefix(vis, txt, torch.ones(txt.shape[:2], dtype=torch.bool), pol.normalizer.normalize_state(s), with_aux=True)
-    kp = aux["keypoints"][0]  # [n_cam, Q, 5]
-    out = []
-    for ci, key in enumerate(cfg.image_keys):
-        fr = obs.frames[key]; seg = fr.segmentation
-        pos = {}
-        for role, c in (("T", ins.color), ("A", ins.base[0]), ("B", ins.base[1])):
-            ys, xs = np.nonzero(seg == obs.seg_ids[c])
-            pos[role] = (None if len(xs) == 0 else ((xs.mean() + 0.5) / seg.shape[1] * 2 - 1, (ys.mean() + 0.5) / seg.shape[0] * 2 - 1))
-        k0 = kp[ci, 0, :2].numpy()
-        d = {r: (round(float(np.hypot(*(k0 - np.array(p)))), 2) if p else None) for r, p in pos.items()}
-        near = min((v, r) for r, v in d.items() if v is not None)[1] if any(v is not None for v in d.values()) else "-"
-        out.append(f"{key}: slot0 nearest {near} dist {d}")
-    print(seed, ins.text[:60], "|", " ; ".join(out))
-env.close()
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+
+import numpy as np
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", required=True, help="minivla checkpoint folder")
+    ap.add_argument("--seeds", default="2000-2007", help="first-last (inclusive)")
+    ap.add_argument("--out", default=None, help="also write one JSON line per seed here")
+    args = ap.parse_args(argv)
+    try:
+        first, last = (int(s) for s in args.seeds.split("-"))
+    except ValueError:
+        ap.error(f"--seeds must be FIRST-LAST, e.g. 2000-2007, got {args.seeds!r}")
+
+    import torch
+
+    torch.set_num_threads(1)
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.pairs import load_min_completion, make_spec
+    from corevla.policy.minivla.encoders import images_tensor
+    from corevla.policy.minivla.weights import load_policy
+
+    pol = load_policy(args.policy)
+    cfg = pol.cfg
+    if not cfg.keypoint_heads:
+        raise SystemExit(f"{args.policy} has no instruction keypoints (keypoint_heads = 0)")
+    env = LangSwitchEnv(camera_size=128)
+    m_a = load_min_completion("expert")
+    rows, tally = [], Counter()
+    for seed in range(first, last + 1):
+        ins = make_spec(seed, "stack", None, m_a).old
+        env.reset(seed, ins)
+        obs = env.observe(with_frames=True)
+        with torch.inference_mode():
+            vis = pol.vision(images_tensor(obs.images, cfg))[None]
+            txt = pol.text(ins.text)[None]
+            state = pol.normalizer.normalize_state(torch.from_numpy(np.asarray(obs.state, np.float32))[None])
+            _, _, aux = pol.model.embed_prefix(vis, txt, torch.ones(txt.shape[:2], dtype=torch.bool), state,
+                                               with_aux=True)
+        row = dict(seed=seed, instruction=ins.text)
+        for ci, cam in enumerate(cfg.image_keys):
+            seg = obs.frames[cam].segmentation
+            h, w = seg.shape
+            k0 = aux["keypoints"][0, ci, 0, :2].numpy()
+            dist = {}
+            for role, colour in (("T", ins.color), ("A", ins.base[0]), ("B", ins.base[1])):
+                ys, xs = np.nonzero(seg == obs.seg_ids[colour])
+                if len(xs):  # mask centre in the heatmap's [-1, 1] coordinates (x right, y down)
+                    c = np.array([(xs.mean() + 0.5) / w * 2 - 1, (ys.mean() + 0.5) / h * 2 - 1])
+                    dist[role] = round(float(np.linalg.norm(k0 - c)), 3)
+            nearest = min(dist, key=dist.get) if dist else None
+            row[cam] = dict(nearest=nearest, dist=dist)
+            tally[(cam, nearest)] += 1
+        rows.append(row)
+        print(f"{seed} " + " ; ".join(f"{cam}: nearest {row[cam]['nearest']} {row[cam]['dist']}"
+                                      for cam in cfg.image_keys))
+    env.close()
+    for cam in cfg.image_keys:
+        print(f"{cam}: slot 0 nearest " + ", ".join(f"{r} {tally[(cam, r)]}" for r in ("T", "A", "B", None))
+              + "  (trained on B at frame 0)")
+    if args.out:
+        with open(args.out, "w") as f:
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+
+
+if __name__ == "__main__":
+    main()
