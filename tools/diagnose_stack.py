@@ -13,22 +13,13 @@ the pair / success.
 
 from __future__ import annotations
 
-import argparse
-import json
 
 import numpy as np
+from stack_cli import parse_args, write_jsonl
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", required=True, help="checkpoint folder, or 'expert'")
-    ap.add_argument("--seeds", default="2000-2007", help="first-last (inclusive)")
-    ap.add_argument("--out", default=None, help="also write one JSON line per episode here")
-    args = ap.parse_args(argv)
-    try:
-        first, last = (int(s) for s in args.seeds.split("-"))
-    except ValueError:
-        ap.error(f"--seeds must be FIRST-LAST, e.g. 2000-2007, got {args.seeds!r}")
+    args, seeds = parse_args(__doc__, "checkpoint folder, or 'expert'", argv)
 
     import torch
 
@@ -46,7 +37,7 @@ def main(argv=None) -> None:
     ctl = make_controller(args.policy)
     m_a = load_min_completion("expert")
     rows = []
-    for seed in tqdm(range(first, last + 1), desc="stack episodes"):
+    for seed in tqdm(seeds, desc="stack episodes"):
         spec = make_spec(seed, "stack", None, m_a)
         ins = spec.old
         trace: dict = dict(grasps=[], releases=[])
@@ -100,10 +91,7 @@ def main(argv=None) -> None:
     print("stage reached: " + ", ".join(f"{s} {sum(r['stage'] == s for r in rows)}" for s in stages))
     print("first grasp: " + ", ".join(f"{c} {sum(r['grasp_sequence'][:1] == c for r in rows)}" for c in "BTAx")
           + f", none {sum(not r['grasp_sequence'] for r in rows)}  (expected B)")
-    if args.out:
-        with open(args.out, "w") as f:
-            for r in rows:
-                f.write(json.dumps(r) + "\n")
+    write_jsonl(args.out, rows)
 
 
 if __name__ == "__main__":

@@ -10,23 +10,14 @@ to, with the distances in the heatmap's [-1, 1] image coordinates, and a tally.
 
 from __future__ import annotations
 
-import argparse
-import json
 from collections import Counter
 
 import numpy as np
+from stack_cli import parse_args, write_jsonl
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", required=True, help="minivla checkpoint folder")
-    ap.add_argument("--seeds", default="2000-2007", help="first-last (inclusive)")
-    ap.add_argument("--out", default=None, help="also write one JSON line per seed here")
-    args = ap.parse_args(argv)
-    try:
-        first, last = (int(s) for s in args.seeds.split("-"))
-    except ValueError:
-        ap.error(f"--seeds must be FIRST-LAST, e.g. 2000-2007, got {args.seeds!r}")
+    args, seeds = parse_args(__doc__, "minivla checkpoint folder", argv)
 
     import torch
 
@@ -43,7 +34,7 @@ def main(argv=None) -> None:
     env = LangSwitchEnv(camera_size=128)
     m_a = load_min_completion("expert")
     rows, tally = [], Counter()
-    for seed in range(first, last + 1):
+    for seed in seeds:
         ins = make_spec(seed, "stack", None, m_a).old
         env.reset(seed, ins)
         obs = env.observe(with_frames=True)
@@ -74,10 +65,7 @@ def main(argv=None) -> None:
     for cam in cfg.image_keys:
         print(f"{cam}: slot 0 nearest " + ", ".join(f"{r} {tally[(cam, r)]}" for r in ("T", "A", "B", None))
               + "  (trained on B at frame 0)")
-    if args.out:
-        with open(args.out, "w") as f:
-            for r in rows:
-                f.write(json.dumps(r) + "\n")
+    write_jsonl(args.out, rows)
 
 
 if __name__ == "__main__":
