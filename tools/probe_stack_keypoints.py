@@ -1,9 +1,11 @@
-"""Where a checkpoint's slot-0 instruction keypoint falls at frame 0 of stack episodes (issue 3 diagnosis).
+"""Where a checkpoint's instruction keypoints fall at frame 0 of stack episodes (issue 3 diagnosis).
 
-Slot 0 is trained (object-mask loss, docs/minivla.md) on the cube the expert handles at
-that frame: for a pyramid "T on top of A and B", base B first. For each seed this prints,
-per camera, which of T (the first colour word), A and B the slot-0 soft-argmax is nearest
-to, with the distances in the heatmap's [-1, 1] image coordinates, and a tally.
+Slots 0-2 are trained (object-mask loss, docs/minivla.md) on the instruction's cubes; for
+a pyramid "T on top of A and B" slot 1 is A and slot 2 is B, and slot 0 is B at frame 0
+with the default labels (the cube the expert handles first) or T with
+``--stack-slot0 named``. For each seed this prints, per camera and slot, which of T (the
+first colour word), A and B the soft-argmax is nearest to, with the slot-0 distances in
+the heatmap's [-1, 1] image coordinates, and a tally per camera and slot.
 
     .venv/bin/python tools/probe_stack_keypoints.py --policy CKPT [--seeds 2000-2007] [--out F.jsonl]
 """
@@ -14,6 +16,8 @@ from collections import Counter
 
 import numpy as np
 from stack_cli import parse_args, write_jsonl
+
+SLOTS = 3  # labelled instruction slots (envs/langswitch/object_masks.py)
 
 
 def main(argv=None) -> None:
@@ -48,23 +52,27 @@ def main(argv=None) -> None:
         for ci, cam in enumerate(cfg.image_keys):
             seg = obs.frames[cam].segmentation
             h, w = seg.shape
-            k0 = aux["keypoints"][0, ci, 0, :2].numpy()
-            dist = {}
+            centres = {}
             for role, colour in (("T", ins.color), ("A", ins.base[0]), ("B", ins.base[1])):
                 ys, xs = np.nonzero(seg == obs.seg_ids[colour])
                 if len(xs):  # mask centre in the heatmap's [-1, 1] coordinates (x right, y down)
-                    c = np.array([(xs.mean() + 0.5) / w * 2 - 1, (ys.mean() + 0.5) / h * 2 - 1])
-                    dist[role] = round(float(np.linalg.norm(k0 - c)), 3)
-            nearest = min(dist, key=dist.get) if dist else None
-            row[cam] = dict(nearest=nearest, dist=dist)
-            tally[(cam, nearest)] += 1
+                    centres[role] = np.array([(xs.mean() + 0.5) / w * 2 - 1, (ys.mean() + 0.5) / h * 2 - 1])
+            row[cam] = {}
+            for slot in range(SLOTS):
+                k = aux["keypoints"][0, ci, slot, :2].numpy()
+                dist = {r: round(float(np.linalg.norm(k - c)), 3) for r, c in centres.items()}
+                nearest = min(dist, key=dist.get) if dist else None
+                row[cam][f"slot{slot}"] = dict(nearest=nearest, dist=dist)
+                tally[(cam, slot, nearest)] += 1
         rows.append(row)
-        print(f"{seed} " + " ; ".join(f"{cam}: nearest {row[cam]['nearest']} {row[cam]['dist']}"
-                                      for cam in cfg.image_keys))
+        print(f"{seed} " + " ; ".join(
+            f"{cam}: slots 0-2 nearest " + "".join(str(row[cam][f'slot{s}']['nearest']) for s in range(SLOTS))
+            + f" slot 0 {row[cam]['slot0']['dist']}" for cam in cfg.image_keys))
     env.close()
     for cam in cfg.image_keys:
-        print(f"{cam}: slot 0 nearest " + ", ".join(f"{r} {tally[(cam, r)]}" for r in ("T", "A", "B", None))
-              + "  (trained on B at frame 0)")
+        for slot, trained in enumerate(("B (default) or T (--stack-slot0 named)", "A", "B")):
+            print(f"{cam}: slot {slot} nearest " + ", ".join(f"{r} {tally[(cam, slot, r)]}" for r in ("T", "A", "B", None))
+                  + f"  (trained on {trained} at frame 0)")
     write_jsonl(args.out, rows)
 
 

@@ -608,6 +608,38 @@ def test_keypoint_mask_loss_rewards_heatmaps_on_the_labelled_cube(tmp_path):
         keypoint_mask_targets(tmp_path / "m.npz", frames, MiniVLAConfig(keypoint_heads=2))
 
 
+def test_named_slot0_drops_the_labels_of_a_base_cube_handled_first(tmp_path):
+    """--keypoint-slot0 named: a pyramid's live slot-0 labels of the base it moves first
+    (the same map as slot 2's) are dropped; the top cube's labels and other skills' stay."""
+    from corevla.policy.minivla.data import load_training_frames
+    from corevla.policy.minivla.train import keypoint_mask_targets, named_slot0
+
+    n = 4  # one stack episode: frames 0-1 handle base B (slot 2), frames 2-3 the top T
+    maps = np.zeros((3 * n, 32, 32), np.float16)
+    index = np.full((n, 2, 3), -1, np.int32)
+    for i in range(n):
+        b, a, t = 3 * i, 3 * i + 1, 3 * i + 2
+        maps[b, 4, 4 + i], maps[a, 20, 20], maps[t, 10, 10] = 1.0, 1.0, 1.0  # B moves, A and T stay
+        index[i, 0] = [b if i < 2 else t, a, b]
+    index[1, 1] = [3, -1, -1]  # wrist, frame 1: slot 0 without a base label to match stays
+    out = named_slot0(maps, index.astype(np.int64), chunk=3)  # chunks smaller than the frames
+    assert out[:, 0, 0].tolist() == [-1, -1, 8, 11]
+    assert out[1, 1, 0] == 3
+    assert np.array_equal(out[..., 1:], index[..., 1:]) and np.array_equal(named_slot0(maps, out), out)
+    d = {"images": {k: np.zeros((n, 128, 128, 3), np.uint8) for k in ("base", "wrist")},
+         "state": np.zeros((n, 7), np.float32), "action": np.zeros((n, 7), np.float32),
+         "episode_index": np.zeros(n, int), "tasks": ["stack"]}
+    frames = load_training_frames(d, ("base", "wrist"), progress=False)
+    np.savez(tmp_path / "f.npz", format="frames", maps=maps, index=index, episode_index=np.array([0]),
+             episode_length=np.array([n]), cameras=np.array(["base", "wrist"]))
+    handled = keypoint_mask_targets(tmp_path / "f.npz", frames, MiniVLAConfig())
+    named = keypoint_mask_targets(tmp_path / "f.npz", frames, MiniVLAConfig(), slot0="named")
+    assert handled["index"][:, 0, 0].tolist() == [0, 3, 8, 11]
+    assert named["index"][:, 0, 0].tolist() == [-1, -1, 8, 11]
+    with pytest.raises(ValueError, match="keypoint_slot0"):
+        TrainConfig(keypoint_slot0="first")
+
+
 def test_object_mask_files_per_source(tmp_path):
     """`corevla train --object-masks`: one file, one per source ('-' none) or 'auto'."""
     from corevla.policy.minivla.train import _mask_files

@@ -146,6 +146,9 @@ class TrainConfig:
     feature_batch: int = 32  # frames per frozen-encoder batch when caching features
     threads: int = 1  # torch threads
     keypoint_mask_weight: float = 0.1  # weight of the object-mask keypoint loss (with --object-masks)
+    # slot 0 of live masks: "handled" = the cube the expert handles at that frame (a pyramid's
+    # base first); "named" = only the instruction's named cube (labels of a base cube dropped)
+    keypoint_slot0: str = "handled"
     model: MiniVLAConfig = field(default_factory=MiniVLAConfig)
 
     def __post_init__(self):
@@ -154,6 +157,8 @@ class TrainConfig:
                 raise ValueError(f"invalid TrainConfig: {name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0:
             raise ValueError(f"invalid TrainConfig: lr must be > 0, got {self.lr}")
+        if self.keypoint_slot0 not in ("handled", "named"):
+            raise ValueError(f"invalid TrainConfig: keypoint_slot0 must be 'handled' or 'named', got {self.keypoint_slot0!r}")
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "model"}

@@ -124,11 +124,32 @@ def _joined(caches: list):
     return caches[0] if len(caches) == 1 else np.concatenate(caches)
 
 
-def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) -> dict:
+def named_slot0(maps: np.ndarray, index: np.ndarray, chunk: int = 8192) -> np.ndarray:
+    """``index`` with every slot-0 label dropped (-1) whose map equals another slot's map
+    of the same frame and camera: in live masks slot 0 is the cube the expert handles, for
+    a pyramid first the base cube it moves, which slot 1 or 2 labels as well. What is left
+    labels slot 0 with the instruction's named cube only, the one its first colour word
+    names in every skill (``TrainConfig.keypoint_slot0 = "named"``)."""
+    out = index.copy()
+    flat = out.reshape(-1, out.shape[-1])
+    for lo in range(0, len(flat), chunk):
+        rows = flat[lo : lo + chunk]
+        dup = np.zeros(len(rows), bool)
+        for s in range(1, rows.shape[1]):
+            both = (rows[:, 0] >= 0) & (rows[:, s] >= 0)
+            i = np.nonzero(both)[0]
+            if len(i):
+                dup[i] |= (maps[rows[i, 0]] == maps[rows[i, s]]).reshape(len(i), -1).all(1)
+        rows[dup, 0] = -1
+    return out
+
+
+def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig, slot0: str = "handled") -> dict:
     """Heatmap targets of one source from its object-masks file (either format of
     envs/langswitch/object_masks.py): ``maps`` [M, S*S] float16 and ``index``
     [n_frames, n_cam, slots] int64, the row of ``maps`` of each (frame, camera, slot) or
-    -1 where unlabelled."""
+    -1 where unlabelled. ``slot0="named"``: see ``named_slot0`` (live masks only; the
+    reset-scene masks label the named cube already)."""
     d = np.load(path)
     e = len(frames.episode_from)
     n_ep = len(d["episode_index"])
@@ -149,6 +170,8 @@ def keypoint_mask_targets(path: str | os.PathLike, frames, mcfg: MiniVLAConfig) 
         if not np.array_equal(d["episode_length"], frames.episode_to - frames.episode_from):
             raise ValueError(f"{path}: episode lengths differ from the dataset's; record the masks again")
         index = d["index"].astype(np.int64)
+        if slot0 == "named":
+            index = named_slot0(maps, index)
     else:  # one map per episode, labelled on its first ``until`` frames
         row = np.full(d["valid"].shape, -1, np.int64)
         row[d["valid"]] = np.arange(len(maps))
@@ -279,7 +302,7 @@ def train(
             raise ValueError(f"{len(files)} object-mask files for {len(parts)} data sources: give one file (it "
                              "labels the first source) or one per source (None / '-' for an unlabelled one)")
         files += [None] * (len(parts) - len(files))
-        per_source = [None if f is None else keypoint_mask_targets(f, q, mcfg) for f, q in zip(files, parts)]
+        per_source = [None if f is None else keypoint_mask_targets(f, q, mcfg, cfg.keypoint_slot0) for f, q in zip(files, parts)]
         masks = join_mask_targets(per_source, [q.num_frames for q in parts])
 
     # ---- model, optimiser, random stream
@@ -420,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "that supervise the keypoints: one file (labels the first --data source), one per source "
                     "('-' = none), or 'auto' (each source's DIR/object_masks.npz where it exists)")
     ap.add_argument("--keypoint-mask-weight", type=float, default=d.keypoint_mask_weight)
+    ap.add_argument("--keypoint-slot0", choices=("handled", "named"), default=d.keypoint_slot0,
+                    help="what slot 0 of live object masks labels: the cube the expert handles at each frame "
+                    "(default; a pyramid's base first) or only the instruction's named cube")
     ap.add_argument("--init-from", default=None,
                     help="start a fresh run from this checkpoint's matching tensors (warm start)")
     ap.add_argument("--no-progress", action="store_true")
@@ -448,6 +474,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(
         steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed,
         ckpt_every=args.ckpt_every, threads=args.threads, model=model, keypoint_mask_weight=args.keypoint_mask_weight,
+        keypoint_slot0=args.keypoint_slot0,
     )
     try:
         data = args.data[0] if len(args.data) == 1 else args.data
