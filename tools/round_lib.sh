@@ -1,6 +1,8 @@
 # The stages that tools/train_bundled.sh and tools/next_round.sh share (sourced, not run).
 # The caller sets W (work dir), CV (the corevla CLI), WORKERS, TK_EPS and EVAL_EPS, and
 # defines log(). Every stage is skipped when its output is complete, so reruns resume.
+# SLOT0 (default named): `corevla train --keypoint-slot0` (docs/minivla.md; session 17:
+# "handled", the labels of every run before it, asks one query for a pyramid's B and T).
 SKILLS=pick,push,pull,place,stack
 
 complete() { [ -f "$1/meta/info.json" ] && [ -f "$1/object_masks.npz" ]; }  # a finished recording
@@ -27,7 +29,7 @@ train_and_eval() {  # train_and_eval R STEPS INIT DATA...: $W/minivla_rR (warm f
   mkdir -p "$out"; [ -e "$out/cache" ] || ln -s ../cache "$out/cache"
   log "train round $r ($steps steps${init:+, from $init}) on $*"
   $CV train --data "$@" --out "$out" --steps "$steps" --ckpt-every 500 --threads "$WORKERS" \
-    --warmup-steps "$([ -n "$init" ] && echo 100 || echo 500)" --object-masks auto "${from[@]}"
+    --warmup-steps "$([ -n "$init" ] && echo 100 || echo 500)" --object-masks auto --keypoint-slot0 "${SLOT0:-named}" "${from[@]}"
   local s ev
   for s in 2000 $((2000 + EVAL_EPS)); do  # keyed on the step count: training on gives a new eval
     ev="$W/eval_r${r}_n${steps}_$s"
