@@ -3,7 +3,7 @@
 Slots 0-2 are trained (object-mask loss, docs/minivla.md) on the instruction's cubes; for
 a pyramid "T on top of A and B" slot 1 is A and slot 2 is B, and slot 0 is B at frame 0
 with the default labels (the cube the expert handles first) or T with
-``--stack-slot0 named``. For each seed this prints, per camera and slot, which of T (the
+``--keypoint-slot0 named``. For each seed this prints, per camera and slot, which of T (the
 first colour word), A and B the soft-argmax is nearest to, with the slot-0 distances in
 the heatmap's [-1, 1] image coordinates, and a tally per camera and slot.
 
@@ -70,7 +70,7 @@ def main(argv=None) -> None:
             + f" slot 0 {row[cam]['slot0']['dist']}" for cam in cfg.image_keys))
     env.close()
     for cam in cfg.image_keys:
-        for slot, trained in enumerate(("B (default) or T (--stack-slot0 named)", "A", "B")):
+        for slot, trained in enumerate(("B (default) or T (--keypoint-slot0 named)", "A", "B")):
             print(f"{cam}: slot {slot} nearest " + ", ".join(f"{r} {tally[(cam, slot, r)]}" for r in ("T", "A", "B", None))
                   + f"  (trained on {trained} at frame 0)")
     write_jsonl(args.out, rows)
