@@ -17,8 +17,6 @@ from collections import Counter
 import numpy as np
 from stack_cli import parse_args, write_jsonl
 
-SLOTS = 3  # labelled instruction slots (envs/langswitch/object_masks.py)
-
 
 def main(argv=None) -> None:
     args, seeds = parse_args(__doc__, "minivla checkpoint folder", argv)
@@ -27,6 +25,7 @@ def main(argv=None) -> None:
 
     torch.set_num_threads(1)
     from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.object_masks import SLOTS  # the labelled instruction slots
     from corevla.envs.langswitch.pairs import load_min_completion, make_spec
     from corevla.policy.minivla.encoders import images_tensor
     from corevla.policy.minivla.weights import load_policy
