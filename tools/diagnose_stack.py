@@ -13,7 +13,6 @@ the pair / success.
 
 from __future__ import annotations
 
-
 import numpy as np
 from stack_cli import parse_args, write_jsonl
 

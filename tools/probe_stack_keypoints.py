@@ -27,7 +27,6 @@ def main(argv=None) -> None:
     from corevla.envs.langswitch.env import LangSwitchEnv
     from corevla.envs.langswitch.object_masks import SLOTS  # the labelled instruction slots
     from corevla.envs.langswitch.pairs import load_min_completion, make_spec
-    from corevla.policy.minivla.encoders import images_tensor
     from corevla.policy.minivla.weights import load_policy
 
     pol = load_policy(args.policy)
@@ -42,11 +41,7 @@ def main(argv=None) -> None:
         env.reset(seed, ins)
         obs = env.observe(with_frames=True)
         with torch.inference_mode():
-            vis = pol.vision(images_tensor(obs.images, cfg))[None]
-            txt = pol.text(ins.text)[None]
-            state = pol.normalizer.normalize_state(torch.from_numpy(np.asarray(obs.state, np.float32))[None])
-            _, _, aux = pol.model.embed_prefix(vis, txt, torch.ones(txt.shape[:2], dtype=torch.bool), state,
-                                               with_aux=True)
+            _, _, aux = pol.embed_prefix(obs, ins.text, with_aux=True)
         row = dict(seed=seed, instruction=ins.text)
         for ci, cam in enumerate(cfg.image_keys):
             seg = obs.frames[cam].segmentation

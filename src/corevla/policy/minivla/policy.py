@@ -115,21 +115,29 @@ class MiniVLAPolicy:
         k = int(samples)
         gen = self._rng if noise is None else noise_generator(noise)
         cfg = self.cfg
-        state = np.asarray(obs.state, dtype=np.float32).reshape(-1)
-        if state.shape != (cfg.state_dim,) or not np.all(np.isfinite(state)):
-            raise ValueError(f"observation state must be {cfg.state_dim} finite numbers, got {obs.state!r}")
+        s = self._state(obs)
         with torch.inference_mode():
-            imgs = images_tensor(obs.images, cfg)
-            vis = self.vision(imgs)[None]  # [1, n_cam, G, C], both cameras in one batch
-            txt = self.text(prompt)[None]
-            s = torch.from_numpy(state)[None]
-            prefix, bias = self.model.embed_prefix(
-                vis, txt, torch.ones(txt.shape[:2], dtype=torch.bool), self.normalizer.normalize_state(s)
-            )
+            prefix, bias = self.embed_prefix(obs, prompt, state=s)
             eps = torch.stack([torch.randn(cfg.chunk_length, cfg.action_dim, generator=gen) for _ in range(k)])
             x, latent = self.model.sample(prefix, bias, eps[None])
             actions = self.normalizer.target_to_chunk(x[0], s)
         return PolicyOutput(actions=actions.numpy().astype(np.float32), latent=latent[0].numpy().astype(np.float32))
+
+    def _state(self, obs: Observation) -> torch.Tensor:
+        """The observation's state as a [1, state_dim] tensor (checked)."""
+        state = np.asarray(obs.state, dtype=np.float32).reshape(-1)
+        if state.shape != (self.cfg.state_dim,) or not np.all(np.isfinite(state)):
+            raise ValueError(f"observation state must be {self.cfg.state_dim} finite numbers, got {obs.state!r}")
+        return torch.from_numpy(state)[None]
+
+    def embed_prefix(self, obs: Observation, prompt: str, with_aux: bool = False, state=None) -> tuple:
+        """``MiniVLA.embed_prefix`` of one observation and instruction: (prefix, bias), plus
+        the keypoints and heatmaps (``aux``) with ``with_aux``; ``state``: the observation's
+        already checked state tensor, if at hand. Call under inference_mode."""
+        vis = self.vision(images_tensor(obs.images, self.cfg))[None]  # [1, n_cam, G, C], both cameras in one batch
+        txt = self.text(prompt)[None]
+        state = self.normalizer.normalize_state(self._state(obs) if state is None else state)
+        return self.model.embed_prefix(vis, txt, torch.ones(txt.shape[:2], dtype=torch.bool), state, with_aux=with_aux)
 
     def reset(self, seed: int | None = None) -> None:
         """New episode. minivla has no temporal state; a seed re-seeds the sampling stream."""

@@ -128,8 +128,9 @@ def named_slot0(maps: np.ndarray, index: np.ndarray, chunk: int = 8192) -> np.nd
     """``index`` with every slot-0 label dropped (-1) whose map equals another slot's map
     of the same frame and camera: in live masks slot 0 is the cube the expert handles, for
     a pyramid first the base cube it moves, which slot 1 or 2 labels as well. What is left
-    labels slot 0 with the instruction's named cube only, the one its first colour word
-    names in every skill (``TrainConfig.keypoint_slot0 = "named"``)."""
+    labels slot 0 with the instruction's named cube, the one its first colour word names in
+    every skill (``TrainConfig.keypoint_slot0 = "named"``), except while the expert sets
+    another cube aside (that cube is in no other slot, so its labels stay)."""
     out = index.copy()
     flat = out.reshape(-1, out.shape[-1])
     for lo in range(0, len(flat), chunk):
