@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -430,6 +431,35 @@ def test_rejects_a_file_that_is_not_a_minivla_checkpoint(tmp_path):
         load_policy(p)
     with pytest.raises(FileNotFoundError, match="corevla train"):
         load_policy(tmp_path / "missing")
+
+
+def test_deployment_knobs_change_how_a_checkpoint_runs_and_its_name(trained, policy):
+    cfg = policy.cfg
+    p = load_policy(trained[0], seed=0, executed_steps=cfg.executed_steps // 2, euler_steps=cfg.euler_steps + 2)
+    assert p.metadata.executed_steps == cfg.executed_steps // 2
+    assert p.metadata.name == f"{policy.metadata.name}+euler_steps={cfg.euler_steps + 2}+executed_steps={cfg.executed_steps // 2}"
+    o = Observation(images={k: np.zeros((128, 128, 3), np.uint8) for k in ("base", "wrist")}, state=np.zeros(7))
+    a = policy.infer(o, "pick up the red cube", noise=3).actions
+    b = p.infer(o, "pick up the red cube", noise=3).actions
+    assert not np.allclose(a, b)  # more Euler steps integrate the same noise differently
+    assert load_policy(trained[0], euler_steps=cfg.euler_steps).metadata.name == policy.metadata.name
+    with pytest.raises(ValueError, match="valid: \\['executed_steps', 'euler_steps'\\]"):
+        load_policy(trained[0], chunk_length=8)
+    with pytest.raises(ValueError, match="executed_steps"):
+        load_policy(trained[0], executed_steps=cfg.chunk_length + 1)
+
+
+def test_knobs_tool_runs_a_checkpoint_from_any_policy_argument(trained, policy, monkeypatch):
+    from corevla.policy.registry import load_policy as load_any
+
+    spec = f"{Path(__file__).resolve().parents[2] / 'tools' / 'minivla_knobs.py'}:make"
+    monkeypatch.delenv("CKPT", raising=False)
+    with pytest.raises(ValueError, match="needs CKPT="):
+        load_any(spec)
+    monkeypatch.setenv("CKPT", str(trained[0]))
+    monkeypatch.setenv("NEXEC", "3")
+    p = load_any(spec)
+    assert p.metadata.executed_steps == 3 and p.metadata.name == f"{policy.metadata.name}+executed_steps=3"
 
 
 def test_untrained_policy_for_benchmarks():

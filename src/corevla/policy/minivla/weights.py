@@ -102,11 +102,24 @@ def load_train_state(path: Path) -> dict:
     return torch.load(str(path), map_location="cpu", weights_only=True)
 
 
-def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0):
+# Settings that only change how the trained network is run, not its weights.
+DEPLOYMENT_KNOBS = ("executed_steps", "euler_steps")
+
+
+def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0, **knobs: int):
     """Build a :class:`MiniVLAPolicy` from a checkpoint (default: the bundled weights).
 
+    ``knobs`` override deployment settings of the checkpoint's config (``DEPLOYMENT_KNOBS``:
+    N executed per query, Euler steps of the flow); the policy's name records them, so
+    results of a run with overrides are not mixed up with the checkpoint's own.
     Needs no network: the frozen encoders load from their installed packages."""
+    import dataclasses
+
     from corevla.policy.minivla.policy import MiniVLAPolicy
+
+    unknown = sorted(set(knobs) - set(DEPLOYMENT_KNOBS))
+    if unknown:
+        raise ValueError(f"unknown minivla deployment setting(s) {unknown}; valid: {list(DEPLOYMENT_KNOBS)}")
 
     if ckpt is None:
         if not BUNDLED_WEIGHTS.is_file():
@@ -116,7 +129,10 @@ def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0):
             )
         ckpt = BUNDLED_WEIGHTS
     cfg, model_sd, norm, info, sha = load_weights(ckpt)
-    return MiniVLAPolicy.from_state(cfg, model_sd, norm, name=f"minivla@{sha[:12]}", info=info, seed=seed)
+    knobs = {k: int(v) for k, v in knobs.items() if v is not None and int(v) != getattr(cfg, k)}
+    name = f"minivla@{sha[:12]}" + "".join(f"+{k}={v}" for k, v in sorted(knobs.items()))
+    cfg = dataclasses.replace(cfg, **knobs)  # MiniVLAConfig validates the new values
+    return MiniVLAPolicy.from_state(cfg, model_sd, norm, name=name, info=info, seed=seed)
 
 
 def load_untrained_policy(seed: int = 0):
