@@ -4,7 +4,8 @@ The registry loads ``file.py:factory`` policies, so the evaluation and diagnosis
 can run a checkpoint with, e.g., N = 4 actions executed per query or 10 Euler steps
 without a new command-line option. Settings come from the environment (worker processes
 inherit it): ``CKPT`` (checkpoint folder, required), ``NEXEC`` (executed_steps) and
-``EULER`` (euler_steps).
+``EULER`` (euler_steps). An evaluation's results store keys episodes on the ``--policy``
+string, which does not show these variables: give each setting its own ``--out``.
 
     CKPT=checkpoints/minivla_r6s_s17 EULER=10 .venv/bin/python tools/diagnose_stack.py \\
         --policy tools/minivla_knobs.py:make
