@@ -88,12 +88,39 @@ def test_expert_solves_every_skill(env, planner, skill):
 
 
 def test_expert_builds_a_pyramid(env, planner):
+    """Base b goes beside base a on a's face towards b (the shortest carry), then the top."""
     from corevla.envs.langswitch.pairs import draw_instructions
 
     env.reset(2)
     ins = draw_instructions(2, "stack")[0]
     env.set_instruction(ins)
+    a, b = ins.base
+    a0, b0 = (env.scene_state().objects[c].position[:2].copy() for c in (a, b))
     assert _solve(env, planner, ins) is not None
+    a1, b1 = (env.scene_state().objects[c].position[:2] for c in (a, b))
+    assert np.linalg.norm(a1 - a0) < 0.01
+    side, towards = (b1 - a1) / np.linalg.norm(b1 - a1), (b0 - a0) / np.linalg.norm(b0 - a0)
+    assert side @ towards > np.cos(np.radians(50))
+
+
+def test_pyramid_spot_is_on_the_base_face_towards_the_mover(env, planner):
+    """_beside: of the anchor's four faces, the one whose normal is closest to the
+    anchor-to-mover direction (unless that spot is off the table area or crowded)."""
+    from corevla.envs.langswitch.expert import BASE_GAP, ScriptedExpert
+    from corevla.envs.langswitch.pairs import draw_instructions
+
+    hits = 0
+    for seed in range(10):
+        env.reset(seed)
+        ins = draw_instructions(seed, "stack")[0]
+        env.set_instruction(ins)
+        a, b = ins.base
+        spot, axis = ScriptedExpert(env, ins, planner)._beside(a, b)
+        pa, pb = (env.scene_state().objects[c].position[:2] for c in (a, b))
+        assert np.linalg.norm(spot[:2] - pa) == pytest.approx(2 * L.CUBE_HALF + BASE_GAP, abs=1e-6)
+        towards = (pb - pa) / np.linalg.norm(pb - pa)
+        hits += axis @ towards >= np.cos(np.pi / 4) - 1e-6
+    assert hits >= 9
 
 
 def test_pyramid_expert_continues_with_a_base_cube_in_hand(env, planner):

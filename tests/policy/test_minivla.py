@@ -355,6 +355,47 @@ def test_several_sources_train_as_their_concatenation(frames, tmp_path):
         concat_frames([load_training_frames(a, keys), load_training_frames(small, keys)])
 
 
+def test_dropped_episodes_never_reach_a_batch(frames, tmp_path):
+    """drop_episodes ("SOURCE=REGEX", --drop DIR=REGEX) leaves a source's matching episodes
+    out of the batches and the normaliser: dropping every blue episode (joint 0 at -0.3 rad)
+    moves joint 0's target mean to about +0.3; the setting is part of the run."""
+    from corevla.policy.minivla.train import _drop_specs, batch_pool
+
+    keys = ("base", "wrist")
+    a, b = _split(frames, slice(0, 30)), _split(frames, slice(30, 72))
+    parts = [load_training_frames(a, keys), load_training_frames(b, keys)]
+    pool = batch_pool(parts, ("1=blue",))
+    kept_b = [t for t in parts[1].episode_task if "blue" not in t]
+    assert len(pool) == 30 + 6 * len(kept_b)
+    rows_b = pool[pool >= 30] - 30
+    assert all("blue" not in parts[1].episode_task[np.searchsorted(parts[1].episode_to, r, "right")] for r in rows_b)
+    assert np.array_equal(batch_pool(parts, ()), np.arange(72))
+    with pytest.raises(ValueError, match="names source 2"):
+        batch_pool(parts, ("2=blue",))
+    with pytest.raises(ValueError, match="leaves no frame"):
+        batch_pool(parts, ("0=cube", "1=cube"))
+    with pytest.raises(ValueError, match="SOURCE=REGEX"):
+        fast_config(drop_episodes=("blue",))
+    with pytest.raises(ValueError, match="bad regex"):
+        fast_config(drop_episodes=("0=(",))
+    assert _drop_specs([f"{tmp_path}/b/=^push the blue"], [str(tmp_path / "a"), str(tmp_path / "b")]) == ("1=^push the blue",)
+    with pytest.raises(ValueError, match="not one of the --data"):
+        _drop_specs([f"{tmp_path}/c=blue"], [str(tmp_path / "a")])
+
+    cfg = fast_config(steps=4, drop_episodes=("0=blue",))
+    res = train(frames, tmp_path / "red", config=cfg, progress=False)
+    _, _, norm, info, _ = load_weights(tmp_path / "red")
+    assert info["frames_trained_on"] == 36 and info["frames"] == 72
+    assert float(norm.target_mean[0]) > 0.25
+    train(frames, tmp_path / "all", config=fast_config(steps=4), progress=False)
+    _, _, norm_all, _, _ = load_weights(tmp_path / "all")
+    assert abs(float(norm_all.target_mean[0])) < 0.1
+    assert json.loads((tmp_path / "red" / "train_config.json").read_text())["drop_episodes"] == ["0=blue"]
+    with pytest.raises(ValueError, match="different settings"):
+        train(frames, tmp_path / "red", config=replace(cfg, steps=8, drop_episodes=()), progress=False)
+    assert res["step"] == 4
+
+
 def test_train_command_on_a_lerobot_v3_dataset(frames, tmp_path):
     """`corevla train` entry point reading a dataset written by corevla.data (image storage)."""
     from corevla.data import DatasetWriter, langswitch_features

@@ -127,7 +127,7 @@ class ScriptedExpert:
                 yield from self._set_aside(c)
         # 2) put the mover beside the anchor base (same yaw, gap BASE_GAP)
         if not self._bases_adjacent(a, b):
-            target, axis = self._beside(anchor, exclude=(a, b, top))
+            target, axis = self._beside(anchor, mover)
             # fingers across the base line, so opening them does not touch the anchor
             perp = np.array([-axis[1], axis[0]])
             res = yield from self.prims.pick_and_place(mover, target, closing=perp, retries=1, eps_verify=0.01)
@@ -149,23 +149,27 @@ class ScriptedExpert:
         sep = np.linalg.norm(view.cube_pos[view.idx(a), :2] - view.cube_pos[view.idx(b), :2])
         return bool(2 * L.CUBE_HALF <= sep <= 2 * L.CUBE_HALF + 0.012)
 
-    def _beside(self, anchor: str, exclude: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """A free spot next to ``anchor`` along one of its face normals, and that axis."""
+    def _beside(self, anchor: str, mover: str) -> tuple[np.ndarray, np.ndarray]:
+        """The spot next to ``anchor`` on its face towards ``mover`` (where the mover is now,
+        on the table or in the hand), and that face's normal. Preferred in this order: a
+        spot no farther from the robot than the spawn region (a top cube placed farther out
+        makes the planner swing the arm round), clear of the other cubes, on the face the
+        mover looks at (its normal closest to the anchor-to-mover direction). The choice
+        depends only on what both cameras show, and the carry is the shortest one."""
         view = self.env.view()
         p = view.cube_pos[view.idx(anchor)]
         yaw = _yaw_of(view.cube_quat[view.idx(anchor)])
         d = 2 * L.CUBE_HALF + BASE_GAP
-        axes = []
-        for k in range(4):
-            ang = yaw + k * np.pi / 2
-            axes.append(np.array([np.cos(ang), np.sin(ang)]))
-        others = [view.cube_pos[view.idx(c), :2] for c in view.colors if c not in exclude]
+        towards = view.cube_pos[view.idx(mover), :2] - p[:2]
+        towards = towards / max(float(np.linalg.norm(towards)), 1e-9)
+        axes = [np.array([np.cos(yaw + k * np.pi / 2), np.sin(yaw + k * np.pi / 2)]) for k in range(4)]
+        others = [view.cube_pos[view.idx(c), :2] for c in view.colors if c not in (anchor, mover)]
 
         def score(ax):
             spot = p[:2] + d * ax
             clear = min([np.linalg.norm(spot - o) for o in others] + [1.0])
-            inside = abs(spot[1]) < 0.2 and -0.16 < spot[0] < 0.1
-            return (inside, clear > 0.065, -abs(spot[0] + 0.03) - abs(spot[1]))
+            inside = abs(spot[1]) < 0.2 and -0.16 < spot[0] < L.SPAWN_X[1]
+            return (inside, clear > 0.065, float(ax @ towards))
 
         ax = max(axes, key=score)
         return np.array([*(p[:2] + d * ax), L.CUBE_HALF]), ax

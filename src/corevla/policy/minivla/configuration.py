@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import asdict, dataclass, field, fields
 
 
@@ -129,6 +130,18 @@ class MiniVLAConfig:
         return hashlib.sha256(blob).hexdigest()[:12]
 
 
+def parse_drop(spec: str) -> tuple[int, "re.Pattern[str]"]:
+    """``"SOURCE=REGEX"`` (TrainConfig.drop_episodes) as (source index, compiled pattern)."""
+    src, sep, rx = str(spec).partition("=")
+    if not sep or not src.strip().isdigit() or not rx:
+        raise ValueError(f"invalid TrainConfig: drop_episodes entry {spec!r} is not SOURCE=REGEX "
+                         "(SOURCE = 0-based --data index, e.g. '0=^(stack|build) ')")
+    try:
+        return int(src), re.compile(rx)
+    except re.error as e:
+        raise ValueError(f"invalid TrainConfig: drop_episodes entry {spec!r}: bad regex ({e})") from e
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run (CPU). Same config + data + seed => same weights."""
@@ -149,6 +162,10 @@ class TrainConfig:
     # slot 0 of live masks: "handled" = the cube the expert handles at that frame (a pyramid's
     # base first); "named" = only the instruction's named cube (labels of a base cube dropped)
     keypoint_slot0: str = "handled"
+    # episodes left out of the batches: "SOURCE=REGEX" drops every episode of data source
+    # SOURCE (0-based, in --data order) whose instruction matches REGEX (re.search), e.g.
+    # "0=^(stack|build) " after the expert's rule for a skill has changed
+    drop_episodes: tuple[str, ...] = ()
     model: MiniVLAConfig = field(default_factory=MiniVLAConfig)
 
     def __post_init__(self):
@@ -159,11 +176,16 @@ class TrainConfig:
             raise ValueError(f"invalid TrainConfig: lr must be > 0, got {self.lr}")
         if self.keypoint_slot0 not in ("handled", "named"):
             raise ValueError(f"invalid TrainConfig: keypoint_slot0 must be 'handled' or 'named', got {self.keypoint_slot0!r}")
+        object.__setattr__(self, "drop_episodes", tuple(str(s) for s in self.drop_episodes))
+        for spec in self.drop_episodes:
+            parse_drop(spec)
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "model"}
+        d["drop_episodes"] = list(self.drop_episodes)
         d["model"] = self.model.to_dict()
         return d
+
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":

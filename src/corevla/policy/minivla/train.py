@@ -27,7 +27,7 @@ import torch
 from tqdm import tqdm
 
 from corevla.data.schema import MASKS_FILE, join_mask_rows
-from corevla.policy.minivla.configuration import MiniVLAConfig, TrainConfig
+from corevla.policy.minivla.configuration import MiniVLAConfig, TrainConfig, parse_drop
 from corevla.policy.minivla.data import TrainingFrames, concat_frames, load_training_frames
 from corevla.policy.minivla.encoders import colour_channels
 from corevla.policy.minivla.modeling import MiniVLA, sample_flow_time
@@ -202,6 +202,24 @@ def keypoint_mask_loss(heatmaps: torch.Tensor, targets: dict, idx: torch.Tensor)
     return (ce * w).sum() / w.sum().clamp_min(1.0)
 
 
+def batch_pool(parts: list[TrainingFrames], drop_episodes: tuple[str, ...]) -> np.ndarray:
+    """Rows of the joined sources that batches are drawn from: every frame, less the
+    episodes that ``drop_episodes`` ("SOURCE=REGEX", TrainConfig) leaves out."""
+    keep = np.ones(sum(q.num_frames for q in parts), bool)
+    offsets = np.cumsum([0] + [q.num_frames for q in parts])
+    for spec in drop_episodes:
+        i, rx = parse_drop(spec)
+        if i >= len(parts):
+            raise ValueError(f"drop_episodes entry {spec!r} names source {i}, but there are {len(parts)} "
+                             f"--data sources (0-{len(parts) - 1})")
+        for a, b, task in zip(parts[i].episode_from, parts[i].episode_to, parts[i].episode_task):
+            if rx.search(task):
+                keep[offsets[i] + a : offsets[i] + b] = False
+    if not keep.any():
+        raise ValueError(f"drop_episodes {list(drop_episodes)} leaves no frame to train on")
+    return np.flatnonzero(keep)
+
+
 def _check_resume(state: dict, cfg: TrainConfig, fingerprint: str, out: Path) -> None:
     old = TrainConfig.from_dict(state["config"]).to_dict()
     new = cfg.to_dict()
@@ -278,8 +296,9 @@ def train(
         _check_resume(resumed, cfg, fingerprint, out)
 
     # ---- frozen features (cached) and training targets
+    pool = batch_pool(parts, cfg.drop_episodes)
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
-    norm = Normalizer.fit(frames.state, frames.action, chunk_idx, mcfg.relative_dims)
+    norm = Normalizer.fit(frames.state[pool], frames.action, chunk_idx[pool], mcfg.relative_dims)
     vis_feats = _joined([vision_feature_cache(q, mcfg, out / "cache", cfg.feature_batch, progress, f)
                          for q, f in zip(parts, part_fp)])
     col_cells = _joined([colour_cache(q, mcfg, out / "cache", 256, progress, f) for q, f in zip(parts, part_fp)])
@@ -341,6 +360,7 @@ def train(
             "train_seconds": round(run_seconds, 1),
             "frames": frames.num_frames,
             "episodes": len(frames.episode_task),
+            "frames_trained_on": int(len(pool)),
             "tasks": len(tasks),
             "data_fingerprint": fingerprint,
             "seed": cfg.seed,
@@ -362,14 +382,14 @@ def train(
         (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
 
     model.train()
-    n = frames.num_frames
+    pool_t = torch.from_numpy(pool)
     t_loop = time.perf_counter()
     bar = tqdm(total=end, initial=min(step, end), desc="train minivla", unit="step", disable=not progress)
     window: list[float] = []
     while step < end:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
-        idx = torch.randint(n, (cfg.batch_size,), generator=gen)
+        idx = pool_t[torch.randint(len(pool_t), (cfg.batch_size,), generator=gen)]
         noise = torch.randn(cfg.batch_size, mcfg.chunk_length, mcfg.action_dim, generator=gen)
         tau = sample_flow_time(cfg.batch_size, mcfg.time_beta_alpha, gen)
         vis = torch.from_numpy(np.asarray(vis_feats[idx.numpy()], dtype=np.float32))
@@ -447,6 +467,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--keypoint-slot0", choices=("handled", "named"), default=d.keypoint_slot0,
                     help="what slot 0 of live object masks labels: the cube the expert handles at each frame "
                     "(default; a pyramid's base first) or only the instruction's named cube")
+    ap.add_argument("--drop", nargs="+", default=[], metavar="DIR=REGEX",
+                    help="leave out the episodes of --data source DIR whose instruction matches REGEX "
+                    "(Python re.search), e.g. after the expert's rule for a skill changed: "
+                    "'W/demos40=^(stack|build) ' (the frames stay in the feature caches)")
     ap.add_argument("--init-from", default=None,
                     help="start a fresh run from this checkpoint's matching tensors (warm start)")
     ap.add_argument("--no-progress", action="store_true")
@@ -465,6 +489,20 @@ def _mask_files(values: list[str] | None, data: list[str]) -> list | None:
     return [None if v == "-" else v for v in values]
 
 
+def _drop_specs(values: list[str], data: list[str]) -> tuple[str, ...]:
+    """--drop DIR=REGEX values as TrainConfig.drop_episodes ("SOURCE=REGEX")."""
+    out = []
+    for v in values:
+        d, sep, rx = v.partition("=")
+        if not sep or not rx:
+            raise ValueError(f"--drop {v!r}: expected DIR=REGEX, e.g. 'W/demos40=^(stack|build) '")
+        hits = [i for i, x in enumerate(data) if Path(x).resolve() == Path(d).resolve()]
+        if not hits:
+            raise ValueError(f"--drop {v!r}: {d} is not one of the --data directories ({', '.join(data)})")
+        out += [f"{i}={rx}" for i in hits]
+    return tuple(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     model = replace(
@@ -478,6 +516,7 @@ def main(argv: list[str] | None = None) -> int:
         keypoint_slot0=args.keypoint_slot0,
     )
     try:
+        cfg = replace(cfg, drop_episodes=_drop_specs(args.drop, args.data))
         data = args.data[0] if len(args.data) == 1 else args.data
         masks = _mask_files(args.object_masks, args.data)
         res = train(data, args.out, config=cfg, stop_after=args.stop_after, resume=not args.no_resume,
