@@ -387,6 +387,8 @@ def test_dropped_episodes_never_reach_a_batch(frames, tmp_path):
     _, _, norm, info, _ = load_weights(tmp_path / "red")
     assert info["frames_trained_on"] == 36 and info["frames"] == 72
     assert float(norm.target_mean[0]) > 0.25
+    red = np.flatnonzero(np.array(["red" in frames["tasks"][e] for e in frames["episode_index"]]))
+    np.testing.assert_allclose(norm.action_mean.numpy(), frames["action"][red].mean(0), rtol=1e-6, atol=1e-7)
     train(frames, tmp_path / "all", config=fast_config(steps=4), progress=False)
     _, _, norm_all, _, _ = load_weights(tmp_path / "all")
     assert abs(float(norm_all.target_mean[0])) < 0.1

@@ -186,7 +186,6 @@ class TrainConfig:
         d["model"] = self.model.to_dict()
         return d
 
-
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         d = dict(d)

@@ -37,10 +37,12 @@ class Normalizer:
     # ----------------------------------------------------------------- fitting
     @classmethod
     def fit(cls, state: np.ndarray, action: np.ndarray, chunk_index: np.ndarray, relative_dims: int) -> "Normalizer":
-        """Statistics from a training set: state [N,S], action [N,A], chunk_index [N,H]."""
+        """Statistics from a training set: state [N,S], action [M,A], chunk_index [N,H] (rows
+        of ``action``; row j of frame i's chunk is chunk_index[i, j], its own action at j = 0),
+        so a subset of frames is given by its state rows and chunk_index rows."""
         s = np.asarray(state, dtype=np.float64)
-        a = np.asarray(action, dtype=np.float64)
-        chunks = a[chunk_index]  # [N, H, A]
+        chunks = np.asarray(action, dtype=np.float64)[chunk_index]  # [N, H, A]
+        a = np.ascontiguousarray(chunks[:, 0])  # each frame's own action
         target = _relative(chunks, s, relative_dims)
         flat = target.reshape(-1, a.shape[1])
         return cls(
