@@ -12,6 +12,17 @@ def _csv(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
 
 
+def _query_range(s: str) -> tuple[int, int]:
+    """``--takeover-queries``: "N" (1..N) or "LO-HI", 1 <= LO <= HI."""
+    try:
+        lo, hi = (1, int(s)) if "-" not in s else tuple(int(x) for x in s.split("-", 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want N or LO-HI (query counts), got {s!r}") from None
+    if not 1 <= lo <= hi:
+        raise argparse.ArgumentTypeError(f"want 1 <= LO <= HI, got {s!r}")
+    return lo, hi
+
+
 def cmd_eval(a: argparse.Namespace) -> int:
     from corevla.bench.manifest import ManifestError
     from corevla.bench.runner import RunError
@@ -97,9 +108,9 @@ def cmd_mincomp(a: argparse.Namespace) -> int:
     from corevla.bench.mincomp import from_run, measure_min_completion
 
     if a.from_run:
-        table = from_run(Path(a.from_run), a.policy, a.episodes, _csv(a.skills))
+        table = from_run(Path(a.from_run), a.policy, a.episodes, _csv(a.skills), a.fallback)
     else:
-        table = measure_min_completion(a.policy, a.episodes, a.seed_start, _csv(a.skills))
+        table = measure_min_completion(a.policy, a.episodes, a.seed_start, _csv(a.skills), a.fallback)
     print(json.dumps(table, indent=2))
     return 0
 
@@ -119,8 +130,8 @@ def cmd_data(a: argparse.Namespace) -> int:
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
     counts = record_dataset(
         Path(a.out), a.episodes_per_skill, _csv(a.skills), workers=a.workers, seed_start=a.seed_start,
-        camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries,
-        object_masks=a.object_masks,
+        camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries[1],
+        object_masks=a.object_masks, takeover_min_query=a.takeover_queries[0],
     )
     print(f"clean episodes per skill: {counts}; dataset at {a.out}")
     if a.object_masks:
@@ -211,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--skills", default="pick,push,pull,place,stack")
     m.add_argument("--from-run", default=None,
                    help="read M_A from the bare No-Switch records of this `corevla eval --out` folder instead")
+    m.add_argument("--fallback", default=None, metavar="POLICY",
+                   help="for a skill the policy never completes, use POLICY's M_A (e.g. expert), recorded as "
+                        "M_A_source; without it such a skill is an error")
     m.set_defaults(fn=cmd_mincomp)
 
     from corevla.bench.demo import DEMO_PAIR, DEMO_SEED, DEMO_TIMING
@@ -239,8 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--takeover-policy", default=None,
                    help="record takeover episodes: this policy runs first, then the expert takes over (DAgger-style); "
                         "use a --seed-start disjoint from the clean demonstrations'")
-    r.add_argument("--takeover-queries", type=int, default=30,
-                   help="the policy runs 1..N queries (drawn from the seed) before the takeover")
+    r.add_argument("--takeover-queries", type=_query_range, default=(1, 30), metavar="N|LO-HI",
+                   help="the policy runs 1..N (or LO..HI) queries, drawn from the seed, before the takeover")
     r.set_defaults(fn=cmd_data)
 
     c = sub.add_parser("calibrate", help="fit a detection bank from successful rollouts of a policy")

@@ -42,3 +42,25 @@ def test_measured_by_expert_rollouts(table):
     got = mc.measure_min_completion("expert", 1, 1000, ["push"])
     assert got["success_rate"] == {"push": 1.0} and 20 < got["M_A"]["push"] < 400
     assert json.loads(table.read_text())["expert"]["M_A"]["push"] == got["M_A"]["push"]
+
+
+def test_a_skill_never_completed_is_an_error_or_takes_the_named_fallback(tmp_path, table):
+    run = tmp_path / "run"
+    run.mkdir()
+    recs = [_rec("stack", 1, 600, False), _rec("stack", 2, 600, False), _rec("push", 1, 70, True)]
+    (run / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    with pytest.raises(RuntimeError, match="never succeeded at stack.*--fallback expert"):
+        mc.from_run(run, "p", 1, ["push", "stack"])
+    with pytest.raises(RuntimeError, match="fallback 'other' has no M_A for stack"):
+        mc.from_run(run, "p", 1, ["push", "stack"], fallback="other")
+    assert "p" not in json.loads(table.read_text())  # a failed fallback writes nothing
+    saved = json.loads(table.read_text())
+    saved["other"]["M_A"]["stack"] = 297
+    table.write_text(json.dumps(saved))
+    got = mc.from_run(run, "p", 1, ["push", "stack"], fallback="other")
+    assert got["M_A"] == {"push": 70, "stack": 297} and got["success_rate"] == {"push": 1.0, "stack": 0.0}
+    assert got["M_A_source"] == {"stack": "other (no success of p in 1 rollouts)"}
+    # measured later with a success, the skill's own M_A replaces the fallback and its source
+    (run / "episodes.jsonl").write_text(json.dumps(_rec("stack", 1, 400, True)) + "\n")
+    got = mc.from_run(run, "p", 1, ["stack"], fallback="other")
+    assert got["M_A"]["stack"] == 400 and "M_A_source" not in got

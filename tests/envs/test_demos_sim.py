@@ -122,8 +122,10 @@ def test_takeover_episodes_start_where_the_policy_left_the_robot(tmp_path):
         write_object_masks(out)
     with pytest.raises(ValueError, match="takeover episodes"):
         record_object_masks(out, tmp_path / "masks.npz", progress=False)
-    with pytest.raises(ValueError, match="takeover_max_query"):
+    with pytest.raises(ValueError, match="1 <= min <= max"):
         record_dataset(out, 1, skills=["push"], takeover_policy=str(ckpt), takeover_max_query=0)
+    with pytest.raises(ValueError, match="1 <= min <= max"):
+        record_dataset(out, 1, skills=["push"], takeover_policy=str(ckpt), takeover_min_query=5, takeover_max_query=4)
 
 
 def test_live_masks_slot_0_follows_the_cube_the_expert_handles(env):

@@ -45,17 +45,21 @@ def episode_id(skill: str, seed: int) -> int:
     return SKILLS.index(skill) * EPISODE_ID_STRIDE + (seed - SEED_START) % EPISODE_ID_STRIDE
 
 
-def takeover_query(seed: int, max_query: int) -> int:
-    """Policy queries before the expert takes over a takeover episode: 1..max_query, from the seed."""
-    return int(np.random.default_rng([seed, 7]).integers(1, max_query + 1))
+def takeover_query(seed: int, max_query: int, min_query: int = 1) -> int:
+    """Policy queries before the expert takes over a takeover episode: min_query..max_query,
+    drawn from the seed (with min_query = 1 the same draw as before min_query existed)."""
+    if not 1 <= min_query <= max_query:
+        raise ValueError(f"takeover queries must satisfy 1 <= min <= max, got {min_query}..{max_query}")
+    return int(np.random.default_rng([seed, 7]).integers(min_query, max_query + 1))
 
 
 def record_episode(
-    env, planner, skill: str, seed: int, cap: int = CAP, policy=None, max_query: int = 0, masks: bool = False
+    env, planner, skill: str, seed: int, cap: int = CAP, policy=None, max_query: int = 0, masks: bool = False,
+    min_query: int = 1,
 ) -> tuple[dict | None, str, str, FrameMasks | None]:
     """Roll the expert out with rendering at every control step.
 
-    With ``policy``, the policy first runs for ``takeover_query(seed, max_query)`` queries
+    With ``policy``, the policy first runs for ``takeover_query(seed, max_query, min_query)`` queries
     (not recorded), then the expert takes over from that state. ``masks``: also the named
     objects' per-frame masks (object_masks.py). Returns (frames or None when rejected,
     instruction text, reason, masks or None).
@@ -71,7 +75,7 @@ def record_episode(
 
         ctrl = PolicyController(policy)
         ctrl.start(env, ins, seed)
-        for _ in range(takeover_query(seed, max_query) * ctrl.n_exec):
+        for _ in range(takeover_query(seed, max_query, min_query) * ctrl.n_exec):
             if env.step(ctrl.act()):
                 return None, ins.text, "the policy succeeded before the takeover", None
     expert = ScriptedExpert(env, ins, planner, attempts=1)
@@ -129,7 +133,7 @@ def recording_lock(staging: Path) -> Iterator[None]:
 
 
 def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0,
-                 masks: bool = False) -> None:
+                 masks: bool = False, min_query: int = 1) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -149,6 +153,7 @@ def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None
         writer=DatasetWriter(root, langswitch_features(camera_size, camera_size), 20, "xarm6"),
         policy=policy,
         max_query=max_query,
+        min_query=min_query,
         root=Path(root),
         masks=masks,
     )
@@ -159,7 +164,8 @@ def _work(job: tuple[str, int]) -> tuple[str, int, bool, str, int]:
     skill, seed = job
     pol = _W["policy"]
     frames, text, reason, fm = record_episode(_W["env"], _W["planner"], skill, seed, policy=pol,
-                                              max_query=_W["max_query"], masks=_W["masks"])
+                                              max_query=_W["max_query"], masks=_W["masks"],
+                                              min_query=_W["min_query"])
     if frames is None:
         return skill, seed, False, reason, 0
     if fm is not None:  # before the episode: an episode is never without its masks
@@ -168,7 +174,7 @@ def _work(job: tuple[str, int]) -> tuple[str, int, bool, str, int]:
         fm.save(part_path(_W["root"], skill, seed))
     extra = dict(skill=skill, seed=seed)
     if pol is not None:
-        extra.update(takeover_policy=pol.metadata.name, takeover_query=takeover_query(seed, _W["max_query"]))
+        extra.update(takeover_policy=pol.metadata.name, takeover_query=takeover_query(seed, _W["max_query"], _W["min_query"]))
     _W["writer"].add_episode(frames, text, episode_id=episode_id(skill, seed), extra=extra)
     return skill, seed, True, "", len(frames["action"])
 
@@ -184,16 +190,18 @@ def record_dataset(
     takeover_policy: str | None = None,
     takeover_max_query: int = 30,
     object_masks: bool = False,
+    takeover_min_query: int = 1,
 ) -> dict:
     """Record (or resume recording) demonstrations into ``out``; returns counts per skill.
 
     takeover_policy: record takeover episodes instead (see the module docstring): the
-    policy (a name or checkpoint path) runs 1..``takeover_max_query`` queries first.
+    policy (a name or checkpoint path) runs ``takeover_min_query``..``takeover_max_query``
+    queries first (a later minimum aims the expert's labels at the task's later stages).
     object_masks: also record the named objects' per-frame masks of every new episode
     (``object_masks.FrameMasks``; joined into ``DIR/object_masks.npz`` by
     ``object_masks.write_object_masks``)."""
-    if takeover_policy is not None and takeover_max_query < 1:
-        raise ValueError(f"takeover_max_query must be >= 1, got {takeover_max_query}")
+    if takeover_policy is not None:
+        takeover_query(0, takeover_max_query, takeover_min_query)  # a bad range fails here, before any worker
     from corevla.data import DatasetWriter, langswitch_features
     from corevla.data import consolidate as consolidate_dataset
 
@@ -239,7 +247,7 @@ def record_dataset(
         bar = tqdm(total=episodes_per_skill * len(skills), desc="demos", unit="ep", dynamic_ncols=True)
         jobs = plan_round()
         ctx = mp.get_context("spawn")
-        init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks)
+        init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks, takeover_min_query)
         pool = ctx.Pool(workers, initializer=guarded_worker_init, initargs=(_init_worker, *init)) if workers > 1 else None
         if pool is None:
             _init_worker(*init)
