@@ -13,7 +13,7 @@
 # Session 15 (round 4): takeover 43 min (an eval beside it), demos 20.5 min, features 24 min,
 # 3000 steps 39 min, quick eval 4.5 min.
 #   bash tools/next_round.sh CKPT R [WORK_DIR]      (default WORK_DIR /root/corevla-data)
-# TK_EPS (60), DEMO_EPS (40), STEPS (3000), WORKERS (2), EVAL_EPS (8), SLOT0 (named, see round_lib.sh),
+# TK_EPS (60), TK_QUERIES (30, or LO-HI: the policy's queries before the takeover), DEMO_EPS (40), STEPS (3000), WORKERS (2), EVAL_EPS (8), SLOT0 (named, see round_lib.sh),
 # EXTRA_DATA (space-separated finished datasets trained on as well, e.g. earlier rounds'
 # takeover data still on this machine: DAgger aggregates every round's corrections)
 set -euo pipefail

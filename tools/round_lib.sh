@@ -1,5 +1,6 @@
 # The stages that tools/train_bundled.sh and tools/next_round.sh share (sourced, not run).
-# The caller sets W (work dir), CV (the corevla CLI), WORKERS, TK_EPS and EVAL_EPS, and
+# The caller sets W (work dir), CV (the corevla CLI), WORKERS, TK_EPS and EVAL_EPS (and may set
+# TK_QUERIES, `corevla data --takeover-queries`: N or LO-HI, default 30), and
 # defines log(). Every stage is skipped when its output is complete, so reruns resume.
 # SLOT0 (default named): `corevla train --keypoint-slot0` (docs/minivla.md; session 17:
 # "handled", the labels of every run before it, asks one query for a pyramid's B and T).
@@ -19,7 +20,7 @@ record_takeover() {  # record_takeover R CKPT OUT: CKPT acts first, the expert t
   complete "$3" && return 0
   log "takeover round $1 from $2"
   $CV data langswitch --episodes-per-skill "$TK_EPS" --seed-start $((100000 + 100000 * $1)) --object-masks \
-    --takeover-policy "$2" --workers "$WORKERS" --out "$3"
+    --takeover-policy "$2" --takeover-queries "${TK_QUERIES:-30}" --workers "$WORKERS" --out "$3"
 }
 
 train_and_eval() {  # train_and_eval R STEPS INIT DATA...: $W/minivla_rR (warm from INIT if set), quick evals
