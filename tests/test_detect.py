@@ -255,6 +255,24 @@ def test_detector_reset_and_history(world):
     assert det.t == 0 and det.history == [] and not det.rule.in_refractory
 
 
+def test_a_task_without_a_bank_is_an_error_or_goes_unscored(world):
+    params, _, _, bank = world
+    far = episode(np.random.default_rng(8), params["push"], 6) + 10 * bank.tasks["push"].model.sigma
+    with pytest.raises(KeyError, match="no calibration bank"):
+        Detector(bank).update(far[0], "stack")
+    with pytest.raises(ValueError, match="unbanked"):
+        Detector(bank, unbanked="ignore")
+    det = Detector(bank, unbanked="skip")
+    # two far-OOD push queries, two unscored stack queries, then push again: the stack
+    # queries break the push run, so the trigger needs 3 fresh push queries
+    events = [det.update(x, t) for x, t in zip(far, ["push", "push", "stack", "stack", "push", "push"])]
+    assert events == [None] * 6
+    assert det.unscored == 2 and det.t == 6
+    assert [math.isnan(r.score) for r in det.history] == [False, False, True, True, False, False]
+    assert det.update(far[0], "push").query_index == 6
+    det.reset()
+    assert det.unscored == 0
+
 # ---- conformal band -----------------------------------------------------------------------
 def test_conformal_band_tracks_time_varying_scores():
     rng = np.random.default_rng(8)

@@ -87,7 +87,8 @@ class CoReController:
             raise ValueError(f"unknown CoRe variant {variant!r}; valid: {', '.join(VARIANTS)}")
         self.policy, self.config, self.variant = policy, config or CoReConfig(), variant
         bank.check_compatible(policy_name=policy.metadata.name, latent_dim=policy.metadata.latent_dim)
-        self.detector = Detector(bank, self.config, threshold=threshold)
+        # a skill without a bank (never completed, so nothing to calibrate on) goes unscored
+        self.detector = Detector(bank, self.config, threshold=threshold, unbanked="skip")
         std = action_std if action_std is not None else bank.extra.get("action_std")
         if std is None:
             raise ValueError("CoRe needs per-dimension in-distribution action std (Eq. 3): pass action_std "
@@ -156,6 +157,7 @@ class CoReController:
             n_triggers=len(recs) + self.false_triggers,
             n_recoveries=len(recs),
             false_triggers=self.false_triggers,
+            unscored_queries=self.detector.unscored,
             n_restored=sum(len(r.result.get("restored", [])) for r in recs),
             recovery_steps=self.recovery_steps,
             first_trigger_step=self.first_trigger_step,

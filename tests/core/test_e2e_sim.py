@@ -1,4 +1,5 @@
-"""End to end on the real simulator with the bundled policy and its bank (issue 7).
+"""End to end on the real simulator with the bundled policy and its bank (issue 7), or,
+until they ship, the committed stand-in checkpoint and its bank (``demo_policy``).
 
 The demo episode (``corevla.bench.demo``): the bare frozen policy fails after the
 instruction switch; wrapped by CoRe, the same policy with the same seeds recovers.
@@ -6,13 +7,9 @@ instruction switch; wrapped by CoRe, the same policy with the same seeds recover
 
 import pytest
 
-from corevla.policy.minivla.weights import BUNDLED_BANK, BUNDLED_WEIGHTS
+from corevla.bench.demo import demo_policy
 
-pytestmark = [
-    pytest.mark.sim,
-    pytest.mark.skipif(not (BUNDLED_WEIGHTS.is_file() and BUNDLED_BANK.is_file()),
-                       reason="not a pass: the bundled minivla weights and bank are not shipped yet (issue 3)"),
-]
+pytestmark = [pytest.mark.sim]
 
 
 def test_bare_fails_and_core_recovers_on_the_demo_episode():
@@ -25,12 +22,14 @@ def test_bare_fails_and_core_recovers_on_the_demo_episode():
     from corevla.envs.langswitch.pairs import load_min_completion, make_spec
     from corevla.policy.registry import load_policy
 
-    pol = load_policy("minivla")
-    spec = make_spec(DEMO_SEED, DEMO_PAIR, DEMO_TIMING, load_min_completion("minivla"))
+    policy, key, bank, _ = demo_policy()
+    assert bank is not None, "neither the bundled weights and bank nor the stand-in checkpoint with its bank.npz"
+    pol = load_policy(policy)
+    spec = make_spec(DEMO_SEED, DEMO_PAIR, DEMO_TIMING, load_min_completion(key))
     env = LangSwitchEnv(camera_size=128)
     try:
         bare = run_episode(env, PolicyController(pol), spec)
-        core = run_episode(env, CoReController(pol, load_bank(BUNDLED_BANK)), spec, method="core")
+        core = run_episode(env, CoReController(pol, load_bank(bank)), spec, method="core")
     finally:
         env.close()
     assert bare["valid"] and core["valid"]

@@ -19,7 +19,25 @@ from pathlib import Path
 
 import numpy as np
 
-DEMO_PAIR, DEMO_TIMING, DEMO_SEED = "pick-push", "mid", 0  # see docs/results.md: bare fails, CoRe recovers
+DEMO_PAIR, DEMO_TIMING, DEMO_SEED = "pick-push", "mid", 2001  # see docs/results.md: bare fails, CoRe recovers
+
+
+def demo_policy(policy: str = "minivla", bank: str | Path | None = None) -> tuple[str, str, Path | None, str]:
+    """(policy to load, its min_completion key, bank, note) for the demo and the end-to-end test:
+    the bundled weights and bank when they ship, else the committed stand-in checkpoint
+    (``weights.STAND_IN``, which misses issue 3's floors) with its bank, else nothing
+    (bank None: show the scripted expert)."""
+    from corevla.policy.minivla.weights import BUNDLED_BANK, BUNDLED_WEIGHTS, STAND_IN, STAND_IN_KEY
+
+    if policy != "minivla" or bank is not None:
+        return policy, policy, Path(bank) if bank is not None else BUNDLED_BANK, ""
+    if BUNDLED_WEIGHTS.is_file() and BUNDLED_BANK.is_file():
+        return "minivla", "minivla", BUNDLED_BANK, ""
+    if (STAND_IN / "model.safetensors").is_file() and (STAND_IN / "bank.npz").is_file():
+        return (str(STAND_IN), STAND_IN_KEY, STAND_IN / "bank.npz",
+                f"The bundled weights do not ship yet (issue 3); this runs the stand-in {STAND_IN_KEY}, the best "
+                "committed checkpoint (No-Switch 78 %: it never completes a stack), with its detection bank.")
+    return policy, policy, None, ""
 
 
 def _frame(env, label: str, phase: str) -> np.ndarray:
@@ -81,7 +99,7 @@ def _score_plot(core, spec, out: Path) -> Path | None:
     return plot_scores([tr], out / "scores.png")
 
 
-def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path | None) -> Path:
+def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path | None, note: str = "") -> Path:
     def row(k):
         return f"<tr><td>{k}</td><td>{html.escape(str(bare.get(k)))}</td><td>{html.escape(str(core.get(k)))}</td></tr>"
 
@@ -99,6 +117,7 @@ table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:3px 8px}}
 <h1>CoRe demo: {html.escape(spec.task)} ({html.escape(str(spec.timing))}), seed {spec.seed}</h1>
 <p>Instruction <b>{html.escape(spec.old.text)}</b> switches to <b>{html.escape(spec.new.text)}</b> at policy step
 {spec.switch_tick}. Same frozen policy and seeds on both sides; left bare, right wrapped by CoRe.</p>
+{f"<p><i>{html.escape(note)}</i></p>" if note else ""}
 <video src="side_by_side.mp4" controls loop muted autoplay></video>
 <table><tr><th></th><th>bare</th><th>CoRe</th></tr>{row("success")}{row("steps")}{row("n_recoveries")}
 {row("n_restored")}{row("planning_s")}{row("physical_s")}</table>
@@ -143,18 +162,19 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
     from corevla.detect import load_bank
     from corevla.envs.langswitch.env import LangSwitchEnv
     from corevla.envs.langswitch.pairs import load_min_completion, make_spec
-    from corevla.policy.minivla.weights import BUNDLED_BANK, BUNDLED_WEIGHTS
     from corevla.policy.registry import load_policy
 
-    if policy == "minivla" and bank is None and not (BUNDLED_WEIGHTS.is_file() and BUNDLED_BANK.is_file()):
-        print(f"note: no bundled minivla weights/bank in {BUNDLED_WEIGHTS.parent} yet: showing the scripted expert")
+    policy, key, bank_path, note = demo_policy(policy, bank)
+    if bank_path is None:
+        print("note: neither bundled minivla weights nor the stand-in checkpoint: showing the scripted expert")
         return expert_demo(out, pair, timing, seed, every)
+    if note:
+        print("note: " + note)
     out.mkdir(parents=True, exist_ok=True)
     pol = load_policy(policy)
-    bank_path = Path(bank) if bank is not None else BUNDLED_BANK
     if not bank_path.is_file():
         raise FileNotFoundError(f"no detection bank at {bank_path}: make one with `corevla calibrate --policy {policy}`")
-    spec = make_spec(seed, pair, timing, load_min_completion(policy))
+    spec = make_spec(seed, pair, timing, load_min_completion(key))
     env = LangSwitchEnv(camera_size=128, human_render=True)
     bare, f_bare = _rollout(env, PolicyController(pol), spec, "bare", every)
     core_ctl = CoReController(pol, load_bank(bank_path))
@@ -168,4 +188,4 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
     (out / "bare.json").write_text(json.dumps(bare, indent=2, default=str))
     (out / "core.json").write_text(json.dumps(core, indent=2, default=str))
     strips = [f for r in core.get("recoveries", []) for f in r.get("frames", [])]
-    return _html(out, spec, bare, core, strips, plot)
+    return _html(out, spec, bare, core, strips, plot, note)

@@ -12,7 +12,11 @@ Semantics (docs/detection.md):
 * the task k is the task of the instruction the policy was queried with at this query
   (after a switch: the new instruction's task). When k changes between two queries both
   runs restart: a run is a run of one task's scores against that task's tau_k;
-* ``reset()`` starts a new episode: query index 0, empty runs, no refractory.
+* ``reset()`` starts a new episode: query index 0, empty runs, no refractory;
+* a task the bank has no model for is an error (``unbanked="error"``, the default), or,
+  with ``unbanked="skip"``, its queries are not scored: s_t = NaN in the history, no run
+  counts and no trigger fires under it, and ``unscored`` counts them (CoRe uses this for
+  a skill its policy never completes, so it has no successful rollouts to calibrate on).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from corevla.detect.bank import Bank, pool_latent
 from corevla.detect.mahalanobis import TaskScorer
 
 THRESHOLD_KINDS = ("quantile", "conformal")
+UNBANKED = ("error", "skip")
 
 
 @dataclass(frozen=True)
@@ -108,9 +113,12 @@ class Detector:
     """
 
     def __init__(self, bank: Bank, config: CoReConfig | None = None, threshold: str = "quantile",
-                 keep_history: bool = True):
+                 keep_history: bool = True, unbanked: str = "error"):
         if threshold not in THRESHOLD_KINDS:
             raise ValueError(f"threshold must be one of {THRESHOLD_KINDS}, got {threshold!r}")
+        if unbanked not in UNBANKED:
+            raise ValueError(f"unbanked must be one of {UNBANKED}, got {unbanked!r}")
+        self.unbanked = unbanked
         if config is None:
             known = CoReConfig.__dataclass_fields__
             config = CoReConfig(**{k: v for k, v in bank.config.items() if k in known})
@@ -129,6 +137,7 @@ class Detector:
         """Start a new episode: query index 0, no run, no refractory, empty history."""
         self.rule.reset()
         self.t = 0
+        self.unscored = 0  # queries under a task without a bank (unbanked="skip")
         self.history: list[QueryRecord] = []
 
     def _scorer(self, task: str) -> TaskScorer:
@@ -153,6 +162,14 @@ class Detector:
     def update(self, h, task: str) -> TriggerEvent | None:
         """Score one policy query under the current instruction's task; return a
         TriggerEvent when the trigger fires."""
+        if self.unbanked == "skip" and task not in self.scorers:
+            self.rule.task, self.rule.above, self.rule.plateau = task, [], []  # a task change: runs restart
+            self.rule.refractory_left = max(0, self.rule.refractory_left - 1)
+            self.unscored += 1
+            if self.keep_history:
+                self.history.append(QueryRecord(self.t, task, float("nan"), float("nan"), self.rule.in_refractory, None))
+            self.t += 1
+            return None
         s = self.score(h, task)
         thr = self.threshold(task)
         refractory = self.rule.in_refractory

@@ -30,6 +30,12 @@ TRAIN_STATE_FILE = "train_state.pt"
 BUNDLED_WEIGHTS = Path(__file__).resolve().parent / "weights" / WEIGHTS_FILE
 # Its detection bank (`corevla calibrate --policy minivla`), shipped beside it.
 BUNDLED_BANK = BUNDLED_WEIGHTS.parent / "bank.npz"
+# Until weights that meet issue 3's floors ship, `make demo` and the end-to-end test run the
+# best committed work-in-progress checkpoint and its bank instead: the stand-in. It lives in
+# the repository checkout (checkpoints/), not in an installed package; STAND_IN_KEY is its
+# name in envs/langswitch/min_completion.json and in the committed eval stores (results/).
+STAND_IN_KEY = "checkpoints/minivla_r10v_s20"
+STAND_IN = Path(__file__).resolve().parents[4] / STAND_IN_KEY
 
 
 def _safetensors():
