@@ -35,6 +35,8 @@ def write_synthetic_run(out: Path, policy: str, methods: list[str], episodes: in
             ]
             rec["n_restored"] = int(rng.integers(0, 3)) if e.method == "core" else int(rng.integers(1, 3))
             rec["post_handoff_steps"] = int(rng.integers(50, 120))
+            rec.update(n_triggers=n_rec, false_triggers=0, unscored_queries=0,
+                       first_trigger_step=e.switch_tick + int(rng.integers(8, 40)))
         if e.method == "bare" and e.timing is not None:
             rec["recoveries"] = []
         if e.seed == 1 and e.task == "pick-pick" and e.timing == "mid":

@@ -12,6 +12,7 @@ import numpy as np
 from corevla.bench.report import load_runs
 from corevla.bench.tables import (
     ablation_table,
+    detection_table,
     langswitch_rows,
     langswitch_table,
     no_switch_table,
@@ -28,7 +29,7 @@ def _records(dirs):
 
 def test_report_writes_every_table_and_figure(synthetic_report):
     out = synthetic_report
-    for stem in ("langswitch", "per_cell", "no_switch", "ablation", "restored_by_family"):
+    for stem in ("langswitch", "per_cell", "no_switch", "ablation", "restored_by_family", "detection"):
         assert (out / f"{stem}.md").read_text().startswith("## ")
         rows = list(csv.reader(io.StringIO((out / f"{stem}.csv").read_text())))
         assert len(rows) >= 2 and all(len(r) == len(rows[0]) for r in rows)
@@ -93,6 +94,26 @@ def test_ablation_follows_the_paper_definitions():
     assert core[2:] == ["83.3", "0.80", "35.0", "5"]  # SR: mean(100, 50, 100); steps: mean(mean(10, 30), 50)
     bare = next(r for r in t.rows if r[1] == "Bare")
     assert bare[2:] == ["0.0", "–", "–", "1"]
+
+
+def test_detection_table_counts_triggers_delays_and_false_triggers():
+    def core(task, timing, first, false=0, unscored=0):
+        return _ep("core", task, timing, first is not None, switch_tick=100, n_triggers=int(first is not None) + false,
+                   first_trigger_step=first, false_triggers=false, unscored_queries=unscored)
+
+    recs = [
+        core("pick-push", "mid", 108), core("pick-push", "deep", 140), core("pick-push", "mid", None, false=1),
+        core("stack-pick", "mid", None, unscored=12), core("pick-pick", "mid", 116),
+        dict(policy="p", method="core", task="push", family=None, timing=None, seed=0, valid=True, success=True,
+             n_triggers=1, first_trigger_step=None, false_triggers=1, unscored_queries=0),
+        _ep("bare", "pick-push", "mid", False),  # bare episodes have no detection
+    ]
+    rows = {r[2]: r[3:] for r in detection_table(recs).rows}
+    assert list(rows) == ["re-grounding", "re-skilling", "no switch"]
+    # re-skilling: 2 of 4 triggered, delays 8 and 40 steps, one false trigger, 12 unscored queries
+    assert rows["re-skilling"] == ["4", "50.0", "24", "37", "1", "12"]
+    assert rows["re-grounding"] == ["1", "100.0", "16", "16", "0", "0"]
+    assert rows["no switch"] == ["1", "–", "–", "–", "1", "0"]
 
 
 def test_timing_series_is_the_mean_over_pairs():

@@ -31,6 +31,7 @@ from corevla.bench.store import ResultStore, StoreProblem, read_records
 from corevla.bench.tables import (
     Table,
     ablation_table,
+    detection_table,
     langswitch_rows,
     no_switch_table,
     per_cell_paper_table,
@@ -131,6 +132,7 @@ def write_report(dirs: list[Path], out: Path | None = None, title: str = "LangSw
         "no_switch": no_switch_table(records),
         "ablation": ablation_table(records),
         "restored_by_family": restored_by_family_table(records),
+        "detection": detection_table(records),
     }
     for stem, t in tables.items():
         (out / f"{stem}.md").write_text(t.markdown())

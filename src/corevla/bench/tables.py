@@ -328,3 +328,39 @@ def recovery_times(records: list[dict]) -> dict[tuple[str, str], dict[str, list[
                 if v is not None:
                     out[(r["policy"], r["method"])][k].append(float(v))
     return {k: v for k, v in out.items() if v["planning_s"] or v["physical_s"]}
+
+
+def _pct(xs: list[float], q: float) -> str:
+    return DASH if not xs else f"{np.percentile(xs, q):.0f}"
+
+
+def detection_table(records: list[dict]) -> Table:
+    """Online detection as the recovery methods saw it, per (policy, method) and switch family
+    plus the unswitched episodes: episodes, share with a trigger after the switch, delay from
+    the switch to the first recovery trigger (control steps, median and p90), episodes with a
+    false trigger (before a switch, or in an unswitched episode), queries left unscored (a
+    task without a bank)."""
+    groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    for r in records:
+        if r.get("valid", True) and r["method"] != "bare" and "n_triggers" in r:
+            groups[(r["policy"], r["method"], r.get("family") or "no switch")].append(r)
+    order = {f: i for i, f in enumerate([*FAMILIES, "no switch"])}
+    rows = []
+    for (pol, m, fam), recs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], order.get(kv[0][2], 99))):
+        switched = fam != "no switch"
+        fired = [r for r in recs if r.get("first_trigger_step") is not None]
+        delay = [r["first_trigger_step"] - r["switch_tick"] for r in fired if r.get("switch_tick") is not None]
+        rows.append([pol, method_label(m), fam, str(len(recs)),
+                     _fmt(100.0 * len(fired) / len(recs)) if switched else DASH,
+                     _pct(delay, 50) if switched else DASH, _pct(delay, 90) if switched else DASH,
+                     str(sum(1 for r in recs if r.get("false_triggers"))),
+                     str(sum(int(r.get("unscored_queries") or 0) for r in recs))])
+    return Table(
+        "Detection",
+        ["Policy", "Method", "Family", "Episodes", "Triggered after switch (%)", "Delay median (steps)",
+         "Delay p90 (steps)", "Episodes with false triggers", "Unscored queries"],
+        rows,
+        ["Delay: control steps from the switch to the first trigger that starts a recovery (the policy queries "
+         "every N steps). False trigger: a trigger before the switch or in an unswitched episode (it starts no "
+         "recovery). Unscored: queries under a skill the detection bank has no model for."],
+    )
