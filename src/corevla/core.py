@@ -62,6 +62,10 @@ class RecoveryRecord:
     physical_steps: int = 0
     result: dict = field(default_factory=dict)
     frames: list[str] = field(default_factory=list)  # PNGs written with --save-frames
+    trigger_query: int = -1  # detector query index t of the trigger
+    trigger_reason: str = ""  # "consec" or "plateau"
+    trigger_threshold: float = 0.0  # tau_k(t) at the trigger
+    score_trace: list[float] = field(default_factory=list)  # s_t of every query since the switch, up to the trigger
 
 
 def write_strip(path, anchor_images: dict, imagined: list[dict], max_cols: int = 16) -> str:
@@ -203,7 +207,9 @@ class CoReController:
         anchor = find_anchor(self.trace, self.policy, self.switched_from, self.prompt, self.sigma, half,
                              cfg.anchor_delta, noise_seed=POLICY_SEED_OFFSET + self.seed)
         af = self.trace[anchor.index]
-        rec = RecoveryRecord(self.step, float(event.score), anchor.index, af.step, anchor.kind, anchor.h_star)
+        rec = RecoveryRecord(self.step, float(event.score), anchor.index, af.step, anchor.kind, anchor.h_star,
+                             trigger_query=int(event.query_index), trigger_reason=event.reason,
+                             trigger_threshold=float(event.threshold), score_trace=self._score_trace())
         live = emb.object_poses()
         remainder = np.zeros((0, 7))
         if self.variant == "episode-reset":
@@ -242,6 +248,11 @@ class CoReController:
         rec.restore = list(subset)
         rec.planning_s = time.perf_counter() - t0
         self._start_realign(rec, anchor, rejoin, q_star, subset, remainder)
+
+    def _score_trace(self) -> list[float]:
+        """s_t of the detector's queries from the switch to now (rounded; NaN: unscored)."""
+        start = self.switch_query or 0
+        return [round(float(r.score), 3) for r in self.detector.history[start:]]
 
     def _save(self, rec: RecoveryRecord, what: str, af: TraceFrame, rollout: Rollout) -> None:
         if self.frames_dir is None:

@@ -39,3 +39,6 @@ def test_bare_fails_and_core_recovers_on_the_demo_episode():
     first = core["recoveries"][0]
     assert first["trigger_step"] > spec.switch_tick and first["anchor_step"] <= first["trigger_step"]
     assert first["planning_s"] > 0 and first["physical_steps"] > 0
+    # the score trace runs from the switch to the trigger, which ends a run of >= n_consec (3) queries
+    assert first["trigger_reason"] in ("consec", "plateau") and len(first["score_trace"]) >= 3
+    assert first["score_trace"][-1] == round(first["trigger_score"], 3) > first["trigger_threshold"] * 0.9
