@@ -104,8 +104,8 @@ def test_detection_table_counts_triggers_delays_and_false_triggers():
     recs = [
         core("pick-push", "mid", 108), core("pick-push", "deep", 140), core("pick-push", "mid", None, false=1),
         core("stack-pick", "mid", None, unscored=12), core("pick-pick", "mid", 116),
-        dict(policy="p", method="core", task="push", family=None, timing=None, seed=0, valid=True, success=True,
-             n_triggers=1, first_trigger_step=None, false_triggers=1, unscored_queries=0),
+        dict(policy="p", method="core", task="push", family="no-switch", timing=None, seed=0, valid=True,
+             success=True, n_triggers=1, first_trigger_step=None, false_triggers=1, unscored_queries=0),
         _ep("bare", "pick-push", "mid", False),  # bare episodes have no detection
     ]
     rows = {r[2]: r[3:] for r in detection_table(recs).rows}

@@ -343,7 +343,7 @@ def detection_table(records: list[dict]) -> Table:
     groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
     for r in records:
         if r.get("valid", True) and r["method"] != "bare" and "n_triggers" in r:
-            groups[(r["policy"], r["method"], r.get("family") or "no switch")].append(r)
+            groups[(r["policy"], r["method"], r["family"] if r.get("timing") else "no switch")].append(r)
     order = {f: i for i, f in enumerate([*FAMILIES, "no switch"])}
     rows = []
     for (pol, m, fam), recs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], order.get(kv[0][2], 99))):
