@@ -65,7 +65,7 @@ class RecoveryRecord:
     trigger_query: int = -1  # detector query index t of the trigger
     trigger_reason: str = ""  # "consec" or "plateau"
     trigger_threshold: float = 0.0  # tau_k(t) at the trigger
-    score_trace: list[float] = field(default_factory=list)  # s_t of every query since the switch, up to the trigger
+    score_trace: list[float | None] = field(default_factory=list)  # s_t of every query since the switch, up to the trigger
 
 
 def write_strip(path, anchor_images: dict, imagined: list[dict], max_cols: int = 16) -> str:
@@ -250,9 +250,9 @@ class CoReController:
         self._start_realign(rec, anchor, rejoin, q_star, subset, remainder)
 
     def _score_trace(self) -> list[float]:
-        """s_t of the detector's queries from the switch to now (rounded; NaN: unscored)."""
+        """s_t of the detector's queries from the switch to now (rounded; None: unscored)."""
         start = self.switch_query or 0
-        return [round(float(r.score), 3) for r in self.detector.history[start:]]
+        return [None if np.isnan(r.score) else round(float(r.score), 3) for r in self.detector.history[start:]]
 
     def _save(self, rec: RecoveryRecord, what: str, af: TraceFrame, rollout: Rollout) -> None:
         if self.frames_dir is None:
