@@ -102,6 +102,12 @@ class TriggerRule:
             self.refractory_left = self.refractory
         return fired
 
+    def skip(self, task: str) -> None:
+        """Advance one query that has no score (a task without a bank): the runs restart, as
+        at a task change, and the refractory countdown goes on."""
+        self.above, self.plateau, self.task = [], [], task
+        self.refractory_left = max(0, self.refractory_left - 1)
+
 
 class Detector:
     """Online suffix OOD detector: Eq. 2 score against a bank plus the trigger rule.
@@ -163,11 +169,11 @@ class Detector:
         """Score one policy query under the current instruction's task; return a
         TriggerEvent when the trigger fires."""
         if self.unbanked == "skip" and task not in self.scorers:
-            self.rule.task, self.rule.above, self.rule.plateau = task, [], []  # a task change: runs restart
-            self.rule.refractory_left = max(0, self.rule.refractory_left - 1)
+            refractory = self.rule.in_refractory
+            self.rule.skip(task)
             self.unscored += 1
             if self.keep_history:
-                self.history.append(QueryRecord(self.t, task, float("nan"), float("nan"), self.rule.in_refractory, None))
+                self.history.append(QueryRecord(self.t, task, float("nan"), float("nan"), refractory, None))
             self.t += 1
             return None
         s = self.score(h, task)
