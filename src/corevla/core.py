@@ -126,6 +126,7 @@ class CoReController:
         self.restore_counts: dict[str, int] = {}
         self.recoveries: list[RecoveryRecord] = []
         self.false_triggers = 0
+        self.false_trigger_events: list[dict] = []  # where each false trigger fired, for inspection
         self.first_trigger_step: int | None = None
         self.recovery_steps = 0
 
@@ -161,6 +162,7 @@ class CoReController:
             n_triggers=len(recs) + self.false_triggers,
             n_recoveries=len(recs),
             false_triggers=self.false_triggers,
+            false_trigger_events=self.false_trigger_events,
             unscored_queries=self.detector.unscored,
             n_restored=sum(len(r.result.get("restored", [])) for r in recs),
             recovery_steps=self.recovery_steps,
@@ -191,6 +193,10 @@ class CoReController:
                 # (Eq. 4, second case) needs a clean reference rollout, which LangSwitch
                 # does not record; the trigger is counted as a false trigger.
                 self.false_triggers += 1
+                self.false_trigger_events.append(dict(
+                    step=self.step, query=int(event.query_index), task=event.task, reason=event.reason,
+                    score=round(float(event.score), 3), threshold=round(float(event.threshold), 3),
+                    run=[round(float(x), 3) for x in event.run]))
             else:
                 if self.first_trigger_step is None:  # post-handoff steps count from here
                     self.first_trigger_step = self.step

@@ -43,6 +43,10 @@ def test_core_loop_recovers_and_records_every_stage(tmp_path):
     env.close()
     assert rec["valid"]
     assert rec["n_recoveries"] >= 1 and rec["false_triggers"] >= 1  # before the switch: counted, no recovery
+    assert len(rec["false_trigger_events"]) == rec["false_triggers"]
+    ft = rec["false_trigger_events"][0]
+    assert ft["step"] <= spec.switch_tick and ft["query"] < core.switch_query and ft["task"] == "pick"
+    assert ft["score"] > ft["threshold"] or ft["reason"] == "plateau"
     first = rec["recoveries"][0]
     assert core.switch_query == -(-spec.switch_tick // pol.metadata.executed_steps)  # first query under l'
     assert first["trigger_step"] > spec.switch_tick
