@@ -30,7 +30,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
     try:
         return _cmd_eval(a)
-    except (ManifestError, StoreError, RunError) as e:
+    except (ManifestError, StoreError, RunError, FileNotFoundError) as e:
         raise SystemExit(f"corevla eval: {e}") from None
 
 

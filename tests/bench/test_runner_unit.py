@@ -53,3 +53,21 @@ def test_bad_pool_arguments_say_what_is_wrong():
         make_pool("slurm", 1)
     with pytest.raises(ValueError, match="--address is for --backend ray"):
         make_pool("local", 1, address="auto")
+
+
+def test_recovery_methods_take_the_bank_beside_the_policy_or_stop_before_any_episode(tmp_path):
+    from corevla.bench.controllers import default_bank
+    from corevla.bench.evaluate import EvalCell, evaluate
+    from corevla.bench.manifest import ManifestError
+    from corevla.policy.minivla.weights import STAND_IN
+
+    assert default_bank(str(STAND_IN)) == STAND_IN / "bank.npz"  # committed with the stand-in
+    assert default_bank(str(STAND_IN / "model.safetensors")) == STAND_IN / "bank.npz"
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    assert default_bank(str(ckpt)) is None  # a checkpoint folder without a bank
+    with pytest.raises(ManifestError, match="need a detection bank and none ships beside policy"):
+        evaluate(str(ckpt), [EvalCell("pick", None)], 1, 0, tmp_path / "out", method="bare,core", workers=1)
+    assert not (tmp_path / "out" / "manifest.jsonl").exists()  # stopped before the manifest and any episode
+    (ckpt / "bank.npz").write_bytes(b"")
+    assert default_bank(str(ckpt)) == ckpt / "bank.npz"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from typing import Protocol
 
 import numpy as np
@@ -91,6 +93,20 @@ class PolicyController:
             out = self.query()
             self.queue = list(out.actions[0, : self.n_exec])
         return self.queue.pop(0)
+
+
+def default_bank(policy: str) -> Path | None:
+    """The detection bank that ships beside a policy, if any: ``bank.npz`` in a checkpoint
+    folder (or beside a ``.safetensors`` file); for ``minivla``, the bundled bank."""
+    from corevla.policy.minivla.weights import BUNDLED_BANK, BUNDLED_WEIGHTS
+
+    if policy == "minivla":
+        return BUNDLED_BANK if BUNDLED_WEIGHTS.is_file() and BUNDLED_BANK.is_file() else None
+    p = Path(policy)
+    folder = p if p.is_dir() else p.parent if p.suffix == ".safetensors" and p.is_file() else None
+    if folder is None or not (folder / BUNDLED_BANK.name).is_file():
+        return None
+    return folder / BUNDLED_BANK.name
 
 
 def make_controller(policy: str, method: str = "bare", bank: str | None = None) -> Controller:

@@ -28,6 +28,22 @@ def _methods(method: str | Sequence[str]) -> list[str]:
     return ms
 
 
+def _bank_beside(policy: str, method) -> Path:
+    """The recovery methods' bank when --bank is not given: the one shipped beside the
+    policy (announced), else a ManifestError before any episode runs."""
+    from corevla.bench.controllers import default_bank
+    from corevla.bench.manifest import ManifestError
+    from corevla.bench.runner import say
+
+    bank = default_bank(policy)
+    if bank is None:
+        recovery = ",".join(m for m in _methods(method) if m != "bare")
+        raise ManifestError(f"method(s) {recovery} need a detection bank and none ships beside policy {policy!r}: "
+                            f"pass --bank BANK.npz, made by `corevla calibrate --policy {policy} --out BANK.npz`")
+    say(f"detection bank: {bank} (shipped beside the policy; pass --bank to use another)")
+    return bank
+
+
 def evaluate(
     policy: str,
     cells: list[Cell],
@@ -57,6 +73,8 @@ def evaluate(
     from corevla.bench.runner import RunError, make_pool, run_lock, run_manifest, say, validity_pass
 
     out = Path(out)
+    if manifest is None and bank is None and any(m != "bare" for m in _methods(method)):
+        bank = _bank_beside(policy, method)
     pool = make_pool(backend, workers, address, policy_server)
     try:
         with run_lock(out):

@@ -130,8 +130,10 @@ def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0, **knobs: i
     if ckpt is None:
         if not BUNDLED_WEIGHTS.is_file():
             raise FileNotFoundError(
-                f"no bundled minivla weights at {BUNDLED_WEIGHTS} yet: train them with "
-                "`corevla train --data DIR --out CKPT` and pass CKPT"
+                f"no bundled minivla weights at {BUNDLED_WEIGHTS} yet (issue 3: no checkpoint meets its "
+                f"floors). Pass a checkpoint instead, e.g. the committed stand-in --policy {STAND_IN_KEY} "
+                "(with its bank checkpoints/minivla_r10v_s20/bank.npz), or train one with "
+                "`corevla train --data DIR --out CKPT`"
             )
         ckpt = BUNDLED_WEIGHTS
     cfg, model_sd, norm, info, sha = load_weights(ckpt)
