@@ -92,9 +92,16 @@ def main(argv=None) -> None:
     print(f"K=8: median {med(w8):.1f} ms wall (p90 {np.percentile(w8, 90):.1f}), {med(c8):.1f} ms CPU")
     print(f"ratio K=8 / K=1: {med(w8) / med(w1):.2f} wall, {med(c8) / med(c1):.2f} CPU   target <= 1.5")
     if detector is not None:
+        # the update alone, timed over many calls (the difference of two ~50 ms medians is noise)
+        lat = policy.infer(obs, prompt, samples=8, noise=0).latent
+        n_upd = 2000
+        c = time.thread_time()
+        for _ in range(n_upd):
+            detector.update(lat, task)
+        upd_ms = (time.thread_time() - c) * 1000 / n_upd
         print(f"K=8 + detector update: median {med(wd):.1f} ms wall, {med(cd):.1f} ms CPU; "
               f"overhead vs plain K=1 query: {med(wd) / med(w1):.2f}x wall, {med(cd) / med(c1):.2f}x CPU; "
-              f"detector alone ~{med(cd) - med(c8):.2f} ms CPU")
+              f"the detector update alone {upd_ms * 1000:.0f} us CPU (mean of {n_upd})")
 
 
 if __name__ == "__main__":
