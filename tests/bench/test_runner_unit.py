@@ -71,3 +71,35 @@ def test_recovery_methods_take_the_bank_beside_the_policy_or_stop_before_any_epi
     assert not (tmp_path / "out" / "manifest.jsonl").exists()  # stopped before the manifest and any episode
     (ckpt / "bank.npz").write_bytes(b"")
     assert default_bank(str(ckpt)) == ckpt / "bank.npz"
+
+
+def test_methods_are_checked_before_the_manifest_and_conformal_is_a_suffix(tmp_path):
+    from corevla.bench.controllers import parse_method
+    from corevla.bench.evaluate import EvalCell, evaluate
+    from corevla.bench.manifest import ManifestError
+    from corevla.bench.tables import method_label
+
+    assert parse_method("bare") == ("bare", "quantile")
+    assert parse_method("core") == ("core", "quantile")
+    assert parse_method("core-no-subset+conformal") == ("core-no-subset", "conformal")
+    for bad in ("bare+conformal", "cor", "core+band", "+conformal"):
+        with pytest.raises(ValueError, match="unknown method"):
+            parse_method(bad)
+    assert method_label("core+conformal") == "CoRe (conformal)"
+    with pytest.raises(ManifestError, match="unknown method 'coer'"):
+        evaluate("expert", [EvalCell("pick", None)], 1, 0, tmp_path / "a", method="bare,coer", workers=1)
+    with pytest.raises(ManifestError, match="expert runs bare only"):
+        evaluate("expert", [EvalCell("pick", None)], 1, 0, tmp_path / "b", method="core", workers=1)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_a_conformal_method_builds_a_controller_whose_detector_uses_the_band():
+    from corevla.bench.controllers import make_controller
+    from corevla.policy.minivla.weights import STAND_IN
+
+    q = make_controller(str(STAND_IN), "core", str(STAND_IN / "bank.npz"))
+    c = make_controller(str(STAND_IN), "anchor-rollback+conformal", str(STAND_IN / "bank.npz"))
+    assert (q.detector.kind, q.variant) == ("quantile", "core")
+    assert (c.detector.kind, c.variant) == ("conformal", "anchor-rollback")
+    assert c.detector.threshold("pick", 0) != c.detector.threshold("pick", 10)  # tau_k(t) varies with t
+    assert q.detector.threshold("pick", 0) == q.detector.threshold("pick", 10)

@@ -109,24 +109,44 @@ def default_bank(policy: str) -> Path | None:
     return folder / BUNDLED_BANK.name
 
 
+CONFORMAL_SUFFIX = "+conformal"  # a recovery method detecting with SAFE's functional band
+
+
+def parse_method(method: str) -> tuple[str, str]:
+    """``bare``, a CoRe variant (core, core-no-subset, anchor-rollback, episode-reset), or a
+    variant with ``+conformal`` (its detector uses the conformal band instead of the fixed
+    0.95 quantile) -> (variant or "bare", threshold kind)."""
+    from corevla.core import VARIANTS
+
+    variant, threshold = method, "quantile"
+    if method.endswith(CONFORMAL_SUFFIX):
+        variant, threshold = method[: -len(CONFORMAL_SUFFIX)], "conformal"
+    if variant == "bare" and threshold == "quantile":
+        return variant, threshold
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown method {method!r}; valid: bare, {', '.join(VARIANTS)}, each variant "
+                         f"optionally with {CONFORMAL_SUFFIX} (e.g. core{CONFORMAL_SUFFIX})")
+    return variant, threshold
+
+
 def make_controller(policy: str, method: str = "bare", bank: str | None = None) -> Controller:
     """``expert`` or any name/path the policy registry loads (e.g. ``minivla``), run bare
-    or wrapped by CoRe (``method`` = core, core-no-subset, anchor-rollback, episode-reset;
-    these need the detection ``bank`` made by ``corevla calibrate``)."""
+    or wrapped by CoRe (``method`` = core, core-no-subset, anchor-rollback, episode-reset,
+    each optionally ``+conformal``, see :func:`parse_method`; these need the detection
+    ``bank`` made by ``corevla calibrate``)."""
     if policy == "expert":
         if method != "bare":
             raise ValueError("the scripted expert runs bare only")
         return ExpertController()
     from corevla.policy.registry import load_policy
 
-    if method == "bare":
+    variant, threshold = parse_method(method)
+    if variant == "bare":
         return PolicyController(load_policy(policy))
-    from corevla.core import VARIANTS, CoReController
+    from corevla.core import CoReController
     from corevla.detect import load_bank
 
-    if method not in VARIANTS:
-        raise ValueError(f"unknown method {method!r}; valid: bare, {', '.join(VARIANTS)}")
     if bank is None:
         raise ValueError(f"method {method!r} needs a detection bank: make one with `corevla calibrate --policy {policy}`")
     pol = load_policy(policy)
-    return CoReController(pol, load_bank(bank), variant=method)
+    return CoReController(pol, load_bank(bank), variant=variant, threshold=threshold)

@@ -28,6 +28,20 @@ def _methods(method: str | Sequence[str]) -> list[str]:
     return ms
 
 
+def _check_methods(policy: str, methods: list[str]) -> None:
+    """Every method known (and the expert bare only) before a manifest is built."""
+    from corevla.bench.controllers import parse_method
+    from corevla.bench.manifest import ManifestError
+
+    for m in methods:
+        try:
+            parse_method(m)
+        except ValueError as e:
+            raise ManifestError(str(e)) from None
+        if policy == "expert" and m != "bare":
+            raise ManifestError(f"the scripted expert runs bare only, not {m!r}")
+
+
 def _bank_beside(policy: str, method) -> Path:
     """The recovery methods' bank when --bank is not given: the one shipped beside the
     policy (announced), else a ManifestError before any episode runs."""
@@ -73,6 +87,8 @@ def evaluate(
     from corevla.bench.runner import RunError, make_pool, run_lock, run_manifest, say, validity_pass
 
     out = Path(out)
+    if manifest is None:
+        _check_methods(policy, _methods(method))
     if manifest is None and bank is None and any(m != "bare" for m in _methods(method)):
         bank = _bank_beside(policy, method)
     pool = make_pool(backend, workers, address, policy_server)

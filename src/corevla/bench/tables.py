@@ -90,6 +90,8 @@ DASH = "–"
 
 
 def method_label(method: str) -> str:
+    if method.endswith("+conformal"):  # a variant detecting with the conformal band
+        return f"{METHOD_LABELS.get(method[: -len('+conformal')], method)} (conformal)"
     return METHOD_LABELS.get(method, method)
 
 
