@@ -42,7 +42,7 @@ def _check_methods(policy: str, methods: list[str]) -> None:
             raise ManifestError(f"the scripted expert runs bare only, not {m!r}")
 
 
-def _bank_beside(policy: str, method) -> Path:
+def _bank_beside(policy: str, methods: list[str]) -> Path:
     """The recovery methods' bank when --bank is not given: the one shipped beside the
     policy (announced), else a ManifestError before any episode runs."""
     from corevla.bench.controllers import default_bank
@@ -51,7 +51,7 @@ def _bank_beside(policy: str, method) -> Path:
 
     bank = default_bank(policy)
     if bank is None:
-        recovery = ",".join(m for m in _methods(method) if m != "bare")
+        recovery = ",".join(m for m in methods if m != "bare")
         raise ManifestError(f"method(s) {recovery} need a detection bank and none ships beside policy {policy!r}: "
                             f"pass --bank BANK.npz, made by `corevla calibrate --policy {policy} --out BANK.npz`")
     say(f"detection bank: {bank} (shipped beside the policy; pass --bank to use another)")
@@ -88,9 +88,10 @@ def evaluate(
 
     out = Path(out)
     if manifest is None:
-        _check_methods(policy, _methods(method))
-    if manifest is None and bank is None and any(m != "bare" for m in _methods(method)):
-        bank = _bank_beside(policy, method)
+        methods = _methods(method)
+        _check_methods(policy, methods)
+        if bank is None and any(m != "bare" for m in methods):
+            bank = _bank_beside(policy, methods)
     pool = make_pool(backend, workers, address, policy_server)
     try:
         with run_lock(out):

@@ -132,7 +132,7 @@ def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0, **knobs: i
             raise FileNotFoundError(
                 f"no bundled minivla weights at {BUNDLED_WEIGHTS} yet (issue 3: no checkpoint meets its "
                 f"floors). Pass a checkpoint instead, e.g. the committed stand-in --policy {STAND_IN_KEY} "
-                "(with its bank checkpoints/minivla_r10v_s20/bank.npz), or train one with "
+                f"(with its bank {STAND_IN_KEY}/bank.npz), or train one with "
                 "`corevla train --data DIR --out CKPT`"
             )
         ckpt = BUNDLED_WEIGHTS
