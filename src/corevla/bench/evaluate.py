@@ -28,8 +28,10 @@ def _methods(method: str | Sequence[str]) -> list[str]:
     return ms
 
 
-def _check_methods(policy: str, methods: list[str]) -> None:
-    """Every method known (and the expert bare only) before a manifest is built."""
+def _check_methods(policy: str, methods: list[str], will_run: bool) -> None:
+    """Every method known before a manifest is built; when its episodes run now, also no
+    recovery method for the scripted expert (a ``--manifest-only`` build only writes the
+    lines; running them later checks the bank and builds the controllers)."""
     from corevla.bench.controllers import parse_method
     from corevla.bench.manifest import ManifestError
 
@@ -38,7 +40,7 @@ def _check_methods(policy: str, methods: list[str]) -> None:
             parse_method(m)
         except ValueError as e:
             raise ManifestError(str(e)) from None
-        if policy == "expert" and m != "bare":
+        if will_run and policy == "expert" and m != "bare":
             raise ManifestError(f"the scripted expert runs bare only, not {m!r}")
 
 
@@ -89,8 +91,8 @@ def evaluate(
     out = Path(out)
     if manifest is None:
         methods = _methods(method)
-        _check_methods(policy, methods)
-        if bank is None and any(m != "bare" for m in methods):
+        _check_methods(policy, methods, will_run=not manifest_only)
+        if bank is None and not manifest_only and any(m != "bare" for m in methods):
             bank = _bank_beside(policy, methods)
     pool = make_pool(backend, workers, address, policy_server)
     try:
