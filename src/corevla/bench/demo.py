@@ -27,14 +27,15 @@ def demo_policy(policy: str = "minivla", bank: str | Path | None = None) -> tupl
     the bundled weights and bank when they ship, else the committed stand-in checkpoint
     (``weights.STAND_IN``, which misses issue 3's floors) with its bank, else nothing
     (bank None: show the scripted expert)."""
-    from corevla.policy.minivla.weights import BUNDLED_BANK, BUNDLED_WEIGHTS, STAND_IN, STAND_IN_KEY, WEIGHTS_FILE
+    from corevla.bench.controllers import default_bank
+    from corevla.policy.minivla.weights import BUNDLED_BANK, STAND_IN, STAND_IN_KEY, WEIGHTS_FILE
 
     if policy != "minivla" or bank is not None:
         return policy, policy, Path(bank) if bank is not None else BUNDLED_BANK, ""
-    if BUNDLED_WEIGHTS.is_file() and BUNDLED_BANK.is_file():
+    if default_bank("minivla") is not None:  # the bundled weights and their bank ship
         return "minivla", "minivla", BUNDLED_BANK, ""
-    bank_file = STAND_IN / BUNDLED_BANK.name
-    if (STAND_IN / WEIGHTS_FILE).is_file() and bank_file.is_file():
+    bank_file = default_bank(str(STAND_IN))
+    if (STAND_IN / WEIGHTS_FILE).is_file() and bank_file is not None:
         return (str(STAND_IN), STAND_IN_KEY, bank_file,
                 f"The bundled weights do not ship yet (issue 3); this runs the stand-in {STAND_IN_KEY}, the best "
                 "committed checkpoint (No-Switch 78 %: it never completes a stack), with its detection bank.")

@@ -105,7 +105,7 @@ def evaluate(
                     m_a = load_min_completion(policy)
                 man = build_manifest(
                     policy,
-                    _methods(method),
+                    methods,
                     [Cell(c.task, c.timing) for c in cells],
                     episodes,
                     m_a=m_a,
@@ -115,7 +115,7 @@ def evaluate(
                     validity=validity,
                     reference=validity_ref,
                     validity_pass=validity_pass(out, pool, quarantine, progress) if validity == "reference" else None,
-                    bank=bank if any(m != "bare" for m in _methods(method)) else None,
+                    bank=bank if any(m != "bare" for m in methods) else None,
                 )
             else:
                 man = manifest if isinstance(manifest, Manifest) else Manifest.read(Path(manifest))
