@@ -8,7 +8,10 @@ functional conformal band) and prints/writes:
 * false triggers in the unswitched episodes;
 * per switch pair and timing: trigger rate after the switch, median / p90 delay in
   queries, and the AUROC of s_t separating post-switch from pre-switch queries;
-* ``scores.png``: s_t against time with tau_k for a few switch episodes.
+* ``scores.png``: s_t against time with tau_k for a few switch episodes;
+* the fixed threshold's trade-off (``--quantiles``): false-trigger episodes and trigger
+  rate after the switch with tau_k at other quantiles of the same calibration scores
+  (``tradeoff.png``, and a table in ``detection.md``).
 
 Task of a query (docs/detection.md): the current instruction's task, i.e. after the
 switch the new task's bank scores the query.
@@ -26,7 +29,15 @@ from pathlib import Path
 import numpy as np
 
 from corevla.detect import load_bank
-from corevla.detect.evaluate import LabelledEpisode, compare_thresholds, format_comparison, plot_scores, summarize
+from corevla.detect.evaluate import (
+    LabelledEpisode,
+    compare_thresholds,
+    format_comparison,
+    plot_scores,
+    plot_tradeoff,
+    summarize,
+    sweep_quantiles,
+)
 
 
 def load_episodes(dirs: list[Path]) -> tuple[list[LabelledEpisode], list[dict]]:
@@ -80,7 +91,15 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", nargs="+", required=True, help="eval folders written with --record-latents")
     ap.add_argument("--out", required=True)
     ap.add_argument("--plot-episodes", type=int, default=4)
+    ap.add_argument("--quantiles", default="0.95,0.97,0.98,0.99,0.995,1",
+                    help="comma-separated quantiles in (0, 1] for the fixed threshold's trade-off ('' skips it)")
     a = ap.parse_args(argv)
+    try:
+        quantiles = [float(q) for q in a.quantiles.split(",") if q.strip()]
+    except ValueError:
+        raise SystemExit(f"--quantiles takes comma-separated numbers in (0, 1], got {a.quantiles!r}") from None
+    if any(not 0 < q <= 1 for q in quantiles):
+        raise SystemExit(f"--quantiles: every quantile must be in (0, 1], got {a.quantiles!r}")
     bank = load_bank(a.bank)
     eps, recs = load_episodes([Path(d) for d in a.runs])
     if not eps:
@@ -94,9 +113,19 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     n_un = sum(1 for e in eps if e.switch_query is None)
     md = markdown(metrics, cells, n_un)
+    sweep = sweep_quantiles(bank, eps, quantiles) if quantiles else []
+    if sweep:
+        md += "\n".join(["### Fixed threshold at other quantiles of the calibration scores", "",
+                         "| quantile | false-trigger episodes | trigger rate after switch | delay median | delay p90 |",
+                         "|---|---|---|---|---|"]
+                        + [f"| {r['quantile']:g} | {r['false_trigger_episodes']} / {r['n_unswitched']} | "
+                           f"{r['trigger_rate_after_switch']:.2f} | {r['delay_median']:.1f} | {r['delay_p90']:.1f} |"
+                           for r in sweep]) + "\n"
+        plot_tradeoff(sweep, out / "tradeoff.png", title=f"fixed threshold tau_k at quantile q, {bank.policy_name}")
     (out / "detection.md").write_text(md)
     (out / "detection.json").write_text(json.dumps(
-        {"overall": metrics, "cells": {k: {f"{p}/{t}": m for (p, t), m in v.items()} for k, v in cells.items()}},
+        {"overall": metrics, "cells": {k: {f"{p}/{t}": m for (p, t), m in v.items()} for k, v in cells.items()},
+         "quantile_sweep": sweep},
         indent=1, default=float))
     # a few switch episodes, one per family of pair, for the picture
     picked, seen = [], set()
@@ -112,8 +141,12 @@ def main(argv=None) -> int:
             shown.append(traces["conformal"][picked[0]])  # one with the band
         plot_scores(shown, out / "scores.png", title=f"suffix OOD score of {bank.policy_name} on switch episodes")
     print(format_comparison(metrics))
+    for r in sweep:
+        print(f"quantile {r['quantile']:<6g} false-trigger episodes {r['false_trigger_episodes']:3d} / {r['n_unswitched']}, "
+              f"trigger rate after switch {r['trigger_rate_after_switch']:.2f}, delay median {r['delay_median']:.1f}")
     print(f"\nunswitched episodes: {n_un}; switched: {len(eps) - n_un}")
-    print(f"wrote {out / 'detection.md'}, {out / 'detection.json'}" + (f", {out / 'scores.png'}" if picked else ""))
+    print(f"wrote {out / 'detection.md'}, {out / 'detection.json'}" + (f", {out / 'scores.png'}" if picked else "")
+          + (f", {out / 'tradeoff.png'}" if sweep else ""))
     return 0
 
 

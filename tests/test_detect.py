@@ -23,7 +23,10 @@ from corevla.detect import (
     fit_bank,
     load_bank,
     plot_scores,
+    plot_tradeoff,
     run_episode,
+    sweep_quantiles,
+    with_quantile,
 )
 from corevla.detect.bank import Bank, split_count
 
@@ -195,6 +198,35 @@ def test_moderate_shift_is_detected_with_short_delay(world):
     # metrics agree with the traces they summarise
     unsw = [tr for tr in traces["quantile"] if tr.switch_query is None]
     assert q["false_trigger_episodes"] == sum(bool(tr.events) for tr in unsw)
+
+
+def test_quantile_sweep_trades_false_triggers_for_detections(world, tmp_path):
+    """Raising tau_k's quantile never adds false triggers nor detections; q = 0.95 is the
+    bank's own tau_k; q = 1 is each task's largest calibration score; bad q is an error."""
+    params, _, _, bank = world
+    assert with_quantile(bank, 0.95).tasks["pull"].tau == pytest.approx(bank.tasks["pull"].tau)
+    top = with_quantile(bank, 1.0)
+    assert top.tasks["push"].tau == pytest.approx(bank.tasks["push"].cal_scores.max())
+    assert top.config["tau_quantile"] == 1.0 and bank.config["tau_quantile"] == 0.95
+    with pytest.raises(ValueError, match=r"\(0, 1\]"):
+        with_quantile(bank, 0.0)
+    rng = np.random.default_rng(11)
+    eps = []
+    for i in range(80):
+        h = episode(rng, params["pull"], 40)
+        if i % 2:
+            h[20:] += 0.6 * bank.tasks["pull"].model.sigma
+        eps.append(LabelledEpisode(h, ("pull",) * 40, 20 if i % 2 else None, f"e{i}"))
+    rows = sweep_quantiles(bank, eps, [0.9, 0.95, 0.99, 1.0])
+    assert [r["quantile"] for r in rows] == [0.9, 0.95, 0.99, 1.0]
+    false = [r["false_trigger_episodes"] for r in rows]
+    hits = [r["trigger_rate_after_switch"] for r in rows]
+    assert false == sorted(false, reverse=True) and hits == sorted(hits, reverse=True)
+    assert false[0] > false[-1]  # the sweep changes something on this data
+    q95, _ = compare_thresholds(bank, eps, kinds=("quantile",))
+    assert rows[1]["false_trigger_episodes"] == q95["quantile"]["false_trigger_episodes"]
+    path = plot_tradeoff(rows, tmp_path / "tradeoff.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 # ---- the trigger state machine on hand-made scores ----------------------------------------
@@ -510,3 +542,6 @@ def test_detection_benchmark_script_on_recorded_latents(tmp_path, load_benchmark
     assert res["overall"]["conformal"]["false_trigger_episodes"] == 0  # both thresholds compared
     assert (tmp_path / "out" / "scores.png").stat().st_size > 10_000
     assert "pick-push | mid | 3 |" in (tmp_path / "out" / "detection.md").read_text()
+    assert [r["quantile"] for r in res["quantile_sweep"]] == [0.95, 0.97, 0.98, 0.99, 0.995, 1.0]
+    assert res["quantile_sweep"][0]["false_trigger_episodes"] == q["false_trigger_episodes"]
+    assert (tmp_path / "out" / "tradeoff.png").stat().st_size > 5_000

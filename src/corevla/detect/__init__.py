@@ -22,8 +22,11 @@ from corevla.detect.evaluate import (
     compare_thresholds,
     format_comparison,
     plot_scores,
+    plot_tradeoff,
     run_episode,
     summarize,
+    sweep_quantiles,
+    with_quantile,
 )
 from corevla.detect.mahalanobis import TaskModel, TaskScorer, fit_task_model
 from corevla.detect.trigger import Detector, QueryRecord, TriggerEvent, TriggerRule
@@ -32,5 +35,6 @@ __all__ = [
     "Band", "Bank", "BankMismatchError", "ConformalInfo", "Detector", "EpisodeTrace",
     "LabelledEpisode", "QueryRecord", "TaskBank", "TaskModel", "TaskScorer", "TriggerEvent",
     "TriggerRule", "auroc", "compare_thresholds", "fit_bank", "fit_task_model",
-    "format_comparison", "load_bank", "plot_scores", "pool_latent", "run_episode", "summarize",
+    "format_comparison", "load_bank", "plot_scores", "plot_tradeoff", "pool_latent", "run_episode",
+    "summarize", "sweep_quantiles", "with_quantile",
 ]

@@ -16,7 +16,7 @@ instruction and the index of the first query issued under the switched instructi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -140,6 +140,61 @@ def compare_thresholds(
         traces[kind] = [run_episode(det, ep) for ep in episodes]
         metrics[kind] = summarize(traces[kind])
     return metrics, traces
+
+
+def with_quantile(bank: Bank, q: float) -> Bank:
+    """The bank with every tau_k re-set to the q-quantile of its own calibration scores
+    (q = 1: the largest calibration score), and its config saying so."""
+    if not 0.0 < q <= 1.0:
+        raise ValueError(f"a threshold quantile must be in (0, 1], got {q}")
+    tasks = {k: replace(tb, tau=float(np.quantile(tb.cal_scores, q))) for k, tb in bank.tasks.items()}
+    return replace(bank, tasks=tasks, config={**bank.config, "tau_quantile": float(q)})
+
+
+def sweep_quantiles(
+    bank: Bank, episodes: list[LabelledEpisode], quantiles: list[float], config: CoReConfig | None = None,
+) -> list[dict]:
+    """The fixed threshold's trade-off: for each quantile q of the calibration scores,
+    ``summarize``'s metrics with tau_k at that quantile (the paper's rule is q = 0.95)."""
+    rows = []
+    for q in quantiles:
+        b = with_quantile(bank, q)
+        if config is not None:
+            config = replace(config, tau_quantile=float(q))
+        metrics, _ = compare_thresholds(b, episodes, config, kinds=("quantile",))
+        rows.append({"quantile": float(q), **metrics["quantile"]})
+    return rows
+
+
+def plot_tradeoff(rows: list[dict], path: str | Path, title: str | None = None) -> Path:
+    """Write a PNG of false-trigger episodes (unswitched) against the trigger rate after
+    the switch, one point per quantile of ``sweep_quantiles``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    if not rows:
+        raise ValueError("plot_tradeoff needs at least one quantile row")
+    path = Path(path)
+    fig = Figure(figsize=(5.5, 4.0), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    x = [r["false_trigger_episodes"] for r in rows]
+    y = [r["trigger_rate_after_switch"] for r in rows]
+    ax.plot(x, y, marker="o", color="C0")
+    for r, xi, yi in zip(rows, x, y):
+        ax.annotate(f"q={r['quantile']:g}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=8)
+    n = rows[0]["n_unswitched"]
+    ax.set_xlabel(f"unswitched episodes with a false trigger (of {n})")
+    ax.set_ylabel("switched episodes triggered after the switch")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlim(left=-0.5)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
 
 
 def format_comparison(metrics: dict[str, dict]) -> str:
