@@ -4,11 +4,15 @@ One query with K=1 and with K=8 samples, two 128x128 images; prints the median w
 CPU (thread) times and their ratios, and the load average: on a shared machine wall
 times include waiting for a core, the CPU times do not. Targets: K=1 <= 50 ms and K=8 <= 1.5 x K=1.
 
-    .venv/bin/python benchmarks/bench_policy.py [--ckpt CKPT] [--repeats 30] [--bank BANK]
+    .venv/bin/python benchmarks/bench_policy.py [--ckpt CKPT] [--repeats 30] [--bank BANK] [--euler-steps S ...]
 
 With --bank (issue 5) it also times a *detection query*: K=8 samples plus the detector's
 update (pool the K latents, Eq. 2, threshold and trigger rule), side by side with the
 plain K=1 query, and prints the overhead ratio.
+
+--euler-steps 5 4 3 times the same checkpoint with each number of Euler steps of the flow
+(a deployment setting, ``load_policy(euler_steps=)``), one after the other in the same run,
+so their figures compare side by side.
 
 Without --ckpt a randomly initialised network of the default configuration is timed (the
 cost does not depend on the weight values).
@@ -31,13 +35,24 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--bank", default=None, help="detection bank of this policy: also time K=8 + detector update")
+    ap.add_argument("--euler-steps", type=int, nargs="+", default=None,
+                    help="time the checkpoint with each of these Euler step counts (default: its own)")
     args = ap.parse_args(argv)
+    if args.euler_steps and (not args.ckpt or min(args.euler_steps) < 1):
+        ap.error("--euler-steps needs --ckpt and positive step counts")
     torch.set_num_threads(args.threads)
+    for steps in args.euler_steps or [None]:
+        time_policy(args, steps)
 
+
+def time_policy(args, euler_steps: int | None) -> None:
     from corevla.policy.minivla import MiniVLAPolicy, load_policy
     from corevla.types import Observation
 
-    policy = load_policy(args.ckpt) if args.ckpt else MiniVLAPolicy.untrained()
+    if args.ckpt:
+        policy = load_policy(args.ckpt, **({"euler_steps": euler_steps} if euler_steps else {}))
+    else:
+        policy = MiniVLAPolicy.untrained()
     meta = policy.metadata
     rng = np.random.default_rng(0)
     h, w = meta.image_size
