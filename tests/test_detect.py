@@ -178,15 +178,21 @@ def test_mean_shift_triggers_after_n_consec_queries(world):
     assert clean >= 36
 
 
-def test_moderate_shift_is_detected_with_short_delay(world):
-    params, _, _, bank = world
-    rng = np.random.default_rng(6)
+def shifted_episodes(rng, params, bank, n, shift):
+    """n 40-query "pull" episodes; the odd ones switch at query 20, where their latents
+    move by ``shift`` fitted standard deviations."""
     eps = []
-    for i in range(60):
+    for i in range(n):
         h = episode(rng, params["pull"], 40)
         if i % 2:
-            h[20:] += 1.0 * bank.tasks["pull"].model.sigma
+            h[20:] += shift * bank.tasks["pull"].model.sigma
         eps.append(LabelledEpisode(h, ("pull",) * 40, 20 if i % 2 else None, f"e{i}"))
+    return eps
+
+
+def test_moderate_shift_is_detected_with_short_delay(world):
+    params, _, _, bank = world
+    eps = shifted_episodes(np.random.default_rng(6), params, bank, 60, shift=1.0)
     metrics, traces = compare_thresholds(bank, eps)
     q, c = metrics["quantile"], metrics["conformal"]
     assert q["trigger_rate_after_switch"] >= 0.9
@@ -210,13 +216,7 @@ def test_quantile_sweep_trades_false_triggers_for_detections(world, tmp_path):
     assert top.config["tau_quantile"] == 1.0 and bank.config["tau_quantile"] == 0.95
     with pytest.raises(ValueError, match=r"\(0, 1\]"):
         with_quantile(bank, 0.0)
-    rng = np.random.default_rng(11)
-    eps = []
-    for i in range(80):
-        h = episode(rng, params["pull"], 40)
-        if i % 2:
-            h[20:] += 0.6 * bank.tasks["pull"].model.sigma
-        eps.append(LabelledEpisode(h, ("pull",) * 40, 20 if i % 2 else None, f"e{i}"))
+    eps = shifted_episodes(np.random.default_rng(11), params, bank, 80, shift=0.6)
     rows = sweep_quantiles(bank, eps, [0.9, 0.95, 0.99, 1.0])
     assert [r["quantile"] for r in rows] == [0.9, 0.95, 0.99, 1.0]
     false = [r["false_trigger_episodes"] for r in rows]

@@ -166,17 +166,31 @@ def sweep_quantiles(
     return rows
 
 
-def plot_tradeoff(rows: list[dict], path: str | Path, title: str | None = None) -> Path:
-    """Write a PNG of false-trigger episodes (unswitched) against the trigger rate after
-    the switch, one point per quantile of ``sweep_quantiles``."""
+def _figure(size: tuple[float, float]):
+    """A headless matplotlib figure (Agg canvas, 110 dpi) of ``size`` inches."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    fig = Figure(figsize=size, dpi=110)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save_png(fig, path: str | Path) -> Path:
+    """Lay out ``fig`` and write it as a PNG at ``path`` (parents created)."""
+    path = Path(path)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
+
+
+def plot_tradeoff(rows: list[dict], path: str | Path, title: str | None = None) -> Path:
+    """Write a PNG of false-trigger episodes (unswitched) against the trigger rate after
+    the switch, one point per quantile of ``sweep_quantiles``."""
     if not rows:
         raise ValueError("plot_tradeoff needs at least one quantile row")
-    path = Path(path)
-    fig = Figure(figsize=(5.5, 4.0), dpi=110)
-    FigureCanvasAgg(fig)
+    fig = _figure((5.5, 4.0))
     ax = fig.subplots()
     x = [r["false_trigger_episodes"] for r in rows]
     y = [r["trigger_rate_after_switch"] for r in rows]
@@ -191,10 +205,7 @@ def plot_tradeoff(rows: list[dict], path: str | Path, title: str | None = None) 
     ax.grid(alpha=0.3)
     if title:
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")
-    return path
+    return _save_png(fig, path)
 
 
 def format_comparison(metrics: dict[str, dict]) -> str:
@@ -214,14 +225,9 @@ def format_comparison(metrics: dict[str, dict]) -> str:
 def plot_scores(traces: list[EpisodeTrace], path: str | Path, title: str | None = None) -> Path:
     """Write a PNG of s_t against the query index with tau_k(t), 0.9 tau_k(t) (plateau
     level), the switch query and the triggers; one panel per trace."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     if not traces:
         raise ValueError("plot_scores needs at least one episode trace")
-    path = Path(path)
-    fig = Figure(figsize=(9.5, 2.2 * len(traces)), dpi=110)
-    FigureCanvasAgg(fig)
+    fig = _figure((9.5, 2.2 * len(traces)))
     axes = fig.subplots(len(traces), 1, squeeze=False)[:, 0]
     for ax, tr in zip(axes, traces):
         t = np.arange(len(tr.scores))
@@ -238,7 +244,4 @@ def plot_scores(traces: list[EpisodeTrace], path: str | Path, title: str | None 
     axes[-1].set_xlabel("policy query t")
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")
-    return path
+    return _save_png(fig, path)
