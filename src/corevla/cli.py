@@ -132,6 +132,7 @@ def cmd_data(a: argparse.Namespace) -> int:
         Path(a.out), a.episodes_per_skill, _csv(a.skills), workers=a.workers, seed_start=a.seed_start,
         camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries[1],
         object_masks=a.object_masks, takeover_min_query=a.takeover_queries[0],
+        fork_every=a.fork_every, fork_length=a.fork_length,
     )
     print(f"clean episodes per skill: {counts}; dataset at {a.out}")
     if a.object_masks:
@@ -254,7 +255,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="record takeover episodes: this policy runs first, then the expert takes over (DAgger-style); "
                         "use a --seed-start disjoint from the clean demonstrations'")
     r.add_argument("--takeover-queries", type=_query_range, default=(1, 30), metavar="N|LO-HI",
-                   help="the policy runs 1..N (or LO..HI) queries, drawn from the seed, before the takeover")
+                   help="the policy runs 1..N (or LO..HI) queries, drawn from the seed, before the takeover; "
+                        "with --fork-every: it runs up to HI queries and forks from query LO on")
+    r.add_argument("--fork-every", type=int, default=0, metavar="N",
+                   help="with --takeover-policy: per-query expert labels instead of one takeover; before every N-th "
+                        "query of the policy's rollout, record a --fork-length-step expert snippet from a snapshot "
+                        "of the scene and undo it")
+    r.add_argument("--fork-length", type=int, default=32, metavar="L",
+                   help="steps of each fork snippet (default 32)")
     r.set_defaults(fn=cmd_data)
 
     c = sub.add_parser("calibrate", help="fit a detection bank from successful rollouts of a policy")

@@ -141,3 +141,67 @@ def test_live_masks_slot_0_follows_the_cube_the_expert_handles(env):
     assert base0 >= 0 and base2 >= 0 and np.array_equal(fm.maps[base0], fm.maps[base2])
     last0, last2 = index[-1, 0, 0], index[-1, 0, 2]
     assert last0 >= 0 and not np.array_equal(fm.maps[last0], fm.maps[last2])
+
+
+def test_fork_snippets_label_the_policys_states_and_leave_its_rollout_alone(tmp_path):
+    """Per-query expert labels: before queries 0 and 2 of the (real, untrained) minivla's
+    rollout a 6-step expert snippet is recorded from a snapshot and undone; the rollout goes
+    on from where it was (its state at query 2 matches a rollout never forked)."""
+    import json
+
+    from corevla.bench.controllers import PolicyController
+    from corevla.data import load_dataset
+    from corevla.data.schema import SOURCES_PATH
+    from corevla.envs.langswitch.demos import FORK_STRIDE, episode_id, record_dataset
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.object_masks import write_object_masks
+    from corevla.envs.langswitch.pairs import draw_instructions
+    from corevla.policy.minivla import MiniVLAPolicy
+    from corevla.policy.minivla.weights import save_weights
+    from corevla.policy.registry import load_policy
+
+    pol = MiniVLAPolicy.untrained(seed=0)
+    ckpt = tmp_path / "untrained.safetensors"
+    save_weights(ckpt, pol.model, pol.normalizer, pol.cfg, {"step": 0})
+    out, seed = tmp_path / "forks", 300_000
+    with pytest.raises(ValueError, match="give takeover_policy"):
+        record_dataset(out, 1, skills=["push"], fork_every=2)
+    assert record_dataset(out, 1, skills=["push"], seed_start=seed, takeover_policy=str(ckpt), takeover_max_query=3,
+                          fork_every=2, fork_length=6, object_masks=True) == {"push": 1}
+    src = [json.loads(line) for line in (out / SOURCES_PATH).read_text().splitlines()]
+    assert [s["extra"]["fork_query"] for s in src] == [0, 2]
+    assert [s["episode_id"] for s in src] == [episode_id("push", seed) * FORK_STRIDE + q for q in (0, 2)]
+    ds = load_dataset(out)
+    assert ds.episode_to.tolist() == [6, 12]
+    state = ds.frames["observation.state"]
+
+    # the same rollout, never forked, on the same seed and policy noise
+    env = LangSwitchEnv(camera_size=128)
+    try:
+        ins = draw_instructions(seed, "push")[0]
+        env.reset(seed, ins)
+        home = env.proprio()
+        ctrl = PolicyController(load_policy(str(ckpt)))  # as the recorder loads it
+        ctrl.start(env, ins, seed)
+        for _ in range(2 * ctrl.n_exec):
+            env.step(ctrl.act())
+        at_q2 = env.proprio()
+        # snapshot / restore: exact back, and the same actions land (nearly) where they did
+        snap = env.snapshot()
+        acts = [ctrl.act() for _ in range(8)]
+        for a in acts:
+            env.step(a)
+        end, cubes = env.proprio(), env.view().cube_pos.copy()
+        env.restore(snap)
+        assert np.array_equal(env.proprio(), at_q2)
+        for a in acts:
+            env.step(a)
+        assert np.abs(env.proprio() - end).max() < 5e-3 and np.abs(env.view().cube_pos - cubes).max() < 1e-3
+    finally:
+        env.close()
+    assert np.allclose(state[0], home, atol=1e-5)  # the first snippet starts at the reset scene
+    moved = np.abs(at_q2[:6] - home[:6]).max()
+    assert moved > 1e-3
+    assert np.abs(state[6][:6] - at_q2[:6]).max() < min(5e-3, 0.2 * moved)  # the fork at query 0 was undone
+    m = np.load(write_object_masks(out))  # each snippet has its live masks
+    assert m["episode_length"].tolist() == [6, 6]

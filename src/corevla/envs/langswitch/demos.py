@@ -14,6 +14,15 @@ takes over; only the expert's frames are recorded, and only when it succeeds cle
 They label the states the policy itself reaches (a missed grasp, a cube knocked aside)
 with how the expert recovers from them; a behaviour-cloned policy never sees those in
 clean demonstrations.
+
+**Fork snippets** (``fork_every``): per-query DAgger labels (Ross et al. 2011) in place of one
+takeover per episode. The policy runs the whole episode; before every ``fork_every``-th of
+its queries the simulator state is saved, a fresh scripted expert plans from that state and
+runs ``fork_length`` steps, which are recorded as one short episode, and the state is
+restored (``LangSwitchEnv.snapshot``) so that the policy goes on from where it was. One
+rollout labels many of the policy's own states, where a takeover labels one. A snippet
+whose expert reports a failure is dropped; the last ``H - 1`` chunk targets of a snippet
+are padded with its last action, as at any episode's end (data.py).
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ if TYPE_CHECKING:
 
 SEED_START = 100_000  # disjoint from the test band (0-400) and the bank seeds (0-500)
 EPISODE_ID_STRIDE = 1_000_000
+FORK_STRIDE = 1_000  # fork snippet ids: a rollout's episode id x 1000 + the query forked at
 CAP = 600
 REJECTED_FILE = "corevla_rejected.jsonl"
 
@@ -107,6 +117,60 @@ def record_episode(
     return frames, ins.text, "", fm
 
 
+def record_fork_snippets(
+    env, planner, skill: str, seed: int, policy, every: int, length: int, max_query: int, masks: bool = False,
+    min_query: int = 1,
+) -> tuple[list[tuple[int, dict, FrameMasks | None]], str, str]:
+    """The policy runs up to ``max_query`` queries (or to success) from the seed's scene;
+    before queries ``min_query - 1``, ``min_query - 1 + every``, ... a ``length``-step expert
+    snippet is recorded from a snapshot and undone (module docstring). Returns ([(query,
+    frames, masks or None)], instruction text, reason when there are none)."""
+    from corevla.bench.controllers import PolicyController
+    from corevla.envs.langswitch.expert import ScriptedExpert
+    from corevla.envs.langswitch.object_masks import FrameMasks
+    from corevla.envs.langswitch.pairs import draw_instructions
+
+    if every < 1 or length < 1:
+        raise ValueError(f"fork_every and fork_length must be >= 1, got {every} and {length}")
+    ins = draw_instructions(seed, skill)[0]
+    env.reset(seed, ins)
+    ctrl = PolicyController(policy)
+    ctrl.start(env, ins, seed)
+    snippets, failures = [], []
+    for q in range(max_query):
+        if q >= min_query - 1 and (q - min_query + 1) % every == 0:
+            snap = env.snapshot()
+            expert = ScriptedExpert(env, ins, planner, attempts=1)
+            fm = FrameMasks(ins) if masks else None
+            cols: dict[str, list] = {"base": [], "wrist": [], "state": [], "action": []}
+            for _ in range(length):
+                obs = env.observe(with_frames=masks)
+                a = next(expert, None)
+                if a is None or expert.failures:
+                    break
+                if fm is not None:
+                    fm.add(obs, expert.prims.handling)
+                for k, v in (("base", obs.images["base"]), ("wrist", obs.images["wrist"]),
+                             ("state", obs.state), ("action", a)):
+                    cols[k].append(v)
+                if env.step(a):
+                    break
+            if expert.failures:
+                failures.append(f"query {q}: " + "; ".join(expert.failures))
+            elif cols["action"]:
+                snippets.append((q, {
+                    "observation.images.base": np.stack(cols["base"]),
+                    "observation.images.wrist": np.stack(cols["wrist"]),
+                    "observation.state": np.stack(cols["state"]).astype(np.float32),
+                    "action": np.stack(cols["action"]).astype(np.float32),
+                }, fm))
+            env.restore(snap)
+        if any(env.step(ctrl.act()) for _ in range(ctrl.n_exec)):
+            break
+    reason = "" if snippets else ("expert failures: " + " | ".join(failures[:3]) if failures else "no fork point reached")
+    return snippets, ins.text, reason
+
+
 # ---------------------------------------------------------------- workers
 _W: dict = {}
 
@@ -133,7 +197,7 @@ def recording_lock(staging: Path) -> Iterator[None]:
 
 
 def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0,
-                 masks: bool = False, min_query: int = 1) -> None:
+                 masks: bool = False, min_query: int = 1, fork: tuple[int, int] | None = None) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -156,6 +220,7 @@ def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None
         min_query=min_query,
         root=Path(root),
         masks=masks,
+        fork=fork,
     )
 
 
@@ -163,6 +228,8 @@ def _work(job: tuple[str, int]) -> tuple[str, int, bool, str, int]:
     raise_worker_error()
     skill, seed = job
     pol = _W["policy"]
+    if _W["fork"] is not None:
+        return _work_forks(skill, seed)
     frames, text, reason, fm = record_episode(_W["env"], _W["planner"], skill, seed, policy=pol,
                                               max_query=_W["max_query"], masks=_W["masks"],
                                               min_query=_W["min_query"])
@@ -179,6 +246,29 @@ def _work(job: tuple[str, int]) -> tuple[str, int, bool, str, int]:
     return skill, seed, True, "", len(frames["action"])
 
 
+def fork_episode_id(skill: str, seed: int, query: int) -> int:
+    """Dataset episode index of the snippet forked before ``query`` of a seed's rollout."""
+    return episode_id(skill, seed) * FORK_STRIDE + query
+
+
+def _work_forks(skill: str, seed: int) -> tuple[str, int, bool, str, int]:
+    every, length = _W["fork"]
+    snippets, text, reason = record_fork_snippets(
+        _W["env"], _W["planner"], skill, seed, _W["policy"], every, length, _W["max_query"],
+        masks=_W["masks"], min_query=_W["min_query"])
+    from corevla.envs.langswitch.object_masks import part_path
+
+    n = 0
+    for q, frames, fm in snippets:
+        if fm is not None:
+            fm.save(part_path(_W["root"], skill, seed, fork=q))
+        extra = dict(skill=skill, seed=seed, takeover_policy=_W["policy"].metadata.name, fork_query=q,
+                     fork_length=length)
+        _W["writer"].add_episode(frames, text, episode_id=fork_episode_id(skill, seed, q), extra=extra)
+        n += len(frames["action"])
+    return skill, seed, bool(snippets), reason, n
+
+
 def record_dataset(
     out: Path,
     episodes_per_skill: int,
@@ -191,6 +281,8 @@ def record_dataset(
     takeover_max_query: int = 30,
     object_masks: bool = False,
     takeover_min_query: int = 1,
+    fork_every: int = 0,
+    fork_length: int = 32,
 ) -> dict:
     """Record (or resume recording) demonstrations into ``out``; returns counts per skill.
 
@@ -199,7 +291,14 @@ def record_dataset(
     queries first (a later minimum aims the expert's labels at the task's later stages).
     object_masks: also record the named objects' per-frame masks of every new episode
     (``object_masks.FrameMasks``; joined into ``DIR/object_masks.npz`` by
-    ``object_masks.write_object_masks``)."""
+    ``object_masks.write_object_masks``).
+    fork_every: with ``takeover_policy``, record fork snippets of ``fork_length`` steps
+    before every ``fork_every``-th query instead (module docstring); an episode counted is
+    one policy rollout with at least one snippet."""
+    if fork_every and takeover_policy is None:
+        raise ValueError("fork snippets label a policy's states: give takeover_policy too")
+    if fork_every < 0 or fork_length < 1:
+        raise ValueError(f"fork_every must be >= 0 and fork_length >= 1, got {fork_every} and {fork_length}")
     if takeover_policy is not None:
         takeover_query(0, takeover_max_query, takeover_min_query)  # a bad range fails here, before any worker
     from corevla.data import DatasetWriter, langswitch_features
@@ -221,6 +320,8 @@ def record_dataset(
                     r = json.loads(line)
                     rejected.add((r["skill"], r["seed"]))
         done = set(writer.finished_ids())
+        if fork_every:  # a rollout is done when any of its snippets is
+            done = {i // FORK_STRIDE for i in done}
         next_seed = {s: seed_start for s in skills}
         clean = {s: 0 for s in skills}
 
@@ -247,7 +348,8 @@ def record_dataset(
         bar = tqdm(total=episodes_per_skill * len(skills), desc="demos", unit="ep", dynamic_ncols=True)
         jobs = plan_round()
         ctx = mp.get_context("spawn")
-        init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks, takeover_min_query)
+        init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks, takeover_min_query,
+                (fork_every, fork_length) if fork_every else None)
         pool = ctx.Pool(workers, initializer=guarded_worker_init, initargs=(_init_worker, *init)) if workers > 1 else None
         if pool is None:
             _init_worker(*init)

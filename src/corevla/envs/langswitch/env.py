@@ -140,6 +140,24 @@ class LangSwitchEnv:
         self.task.agent.controller.reset()
         self.success_now = self._eval()
 
+    def snapshot(self) -> dict:
+        """The whole simulator state (every body's pose and velocity and the arm's joints,
+        ManiSkill's ``get_state_dict``) and the episode's counters, for :meth:`restore`: a
+        rollout forked from here and undone (per-query expert labels, demos.py)."""
+        return dict(
+            sim=_clone(self.task.get_state_dict()),
+            elapsed=self.elapsed_steps,
+            ms_elapsed=self.task._elapsed_steps.clone(),
+            success=(self.success_now, self.ever_success),
+        )
+
+    def restore(self, snap: dict) -> None:
+        """Go back to a :meth:`snapshot`; the next action sets the controller's targets anew."""
+        self.task.set_state_dict(_clone(snap["sim"]))
+        self.task._elapsed_steps = snap["ms_elapsed"].clone()
+        self.elapsed_steps = snap["elapsed"]
+        self.success_now, self.ever_success = snap["success"]
+
     # --------------------------------------------------------------- cameras
     def segmentation_ids(self) -> dict[str, int]:
         """Entity name -> segmentation id (cubes by colour, robot links by link name)."""
@@ -194,3 +212,10 @@ class LangSwitchEnv:
 
     def close(self) -> None:
         self.gym.close()
+
+
+def _clone(state):
+    """A deep copy of a (nested) dict of tensors."""
+    if isinstance(state, dict):
+        return {k: _clone(v) for k, v in state.items()}
+    return state.clone() if isinstance(state, torch.Tensor) else state

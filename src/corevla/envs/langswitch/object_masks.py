@@ -113,9 +113,11 @@ class FrameMasks:
         os.replace(tmp, path)
 
 
-def part_path(root: Path, skill: str, seed: int) -> Path:
-    """Where the live masks of the episode of ``skill`` at ``seed`` wait to be joined."""
-    return Path(root) / PARTS_DIR / f"{skill}_{seed:07d}.npz"
+def part_path(root: Path, skill: str, seed: int, fork: int | None = None) -> Path:
+    """Where the live masks of the episode of ``skill`` at ``seed`` (or of its snippet forked
+    before query ``fork``) wait to be joined."""
+    tail = "" if fork is None else f"_fork{fork:03d}"
+    return Path(root) / PARTS_DIR / f"{skill}_{seed:07d}{tail}.npz"
 
 
 def _sources(root: Path) -> dict[int, dict]:
@@ -136,7 +138,8 @@ def join_frame_masks(dataset: str | Path, out: str | Path) -> Path | None:
     root = Path(dataset)
     by_episode = _sources(root)
     ds = load_dataset(root, keys=["action"], progress=False)
-    paths = [part_path(root, by_episode[int(i)]["skill"], int(by_episode[int(i)]["seed"])) for i in ds.episode_index]
+    src = [by_episode[int(i)] for i in ds.episode_index]
+    paths = [part_path(root, e["skill"], int(e["seed"]), e.get("fork_query")) for e in src]
     if not all(p.exists() for p in paths):
         return None
     parts, lengths = [], []
@@ -173,7 +176,7 @@ def record_object_masks(dataset: str | Path, out: str | Path, grid: int = 32, pr
     by_episode = _sources(root)
     ds = load_dataset(root, keys=["action"], progress=False)
     sources = [by_episode[int(i)] for i in ds.episode_index]
-    taken = [int(i) for i, src in zip(ds.episode_index, sources) if "takeover_query" in src]
+    taken = [int(i) for i, src in zip(ds.episode_index, sources) if "takeover_query" in src or "fork_query" in src]
     if taken:
         more = " ..." if len(taken) > 5 else ""
         raise ValueError(f"{root}: episodes {taken[:5]}{more} are takeover episodes; they start wherever the policy "
