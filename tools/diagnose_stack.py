@@ -62,6 +62,7 @@ def main(argv=None) -> None:
                 held[0] = now
 
         rec = run_episode(env, ctl, spec, on_step=on_step)
+        loose = maniskill_pyramid(env.view(), ins)
         seq = [g["cube"] for g in trace["grasps"]]
         rel_b = [r for r in trace["releases"] if r["cube"] == "B"]
         rel_t = [r for r in trace["releases"] if r["cube"] == "T"]
@@ -80,7 +81,7 @@ def main(argv=None) -> None:
             stage = "wrong cube first"
         else:
             stage = "none grasped"
-        row = dict(seed=seed, instruction=ins.text, success=rec["success"], steps=rec["steps"], stage=stage,
+        row = dict(seed=seed, instruction=ins.text, success=rec["success"], maniskill_pyramid=loose, steps=rec["steps"], stage=stage,
                    grasp_sequence="".join(seq), releases=trace["releases"])
         rows.append(row)
         tqdm.write(f"{seed} {stage:18s} grasps {row['grasp_sequence'] or '-':8s} "
@@ -88,9 +89,27 @@ def main(argv=None) -> None:
     env.close()
     stages = ["none grasped", "wrong cube first", "B grasped", "B placed", "T grasped", "T on the pair", "success"]
     print("stage reached: " + ", ".join(f"{s} {sum(r['stage'] == s for r in rows)}" for s in stages))
+    print(f"ManiSkill StackPyramid-v1's looser predicate at the end: {sum(r['maniskill_pyramid'] for r in rows)} of {len(rows)}")
     print("first grasp: " + ", ".join(f"{c} {sum(r['grasp_sequence'][:1] == c for r in rows)}" for c in "BTAx")
           + f", none {sum(not r['grasp_sequence'] for r in rows)}  (expected B)")
     write_jsonl(args.out, rows)
+
+
+def maniskill_pyramid(v, ins) -> bool:
+    """ManiSkill StackPyramid-v1's success test on the final scene (its ``evaluate``, less
+    the static check): the bases' centres within |2 half-sizes| + 5 mm of each other in xy,
+    the top cube within that of both and more than 2 cm above both, nothing held. Looser
+    than LangSwitch's (skills.py: bases 3.8-5.5 cm apart, top within 1.5 cm of their
+    midpoint); reported beside it, never counted as success."""
+    reach = float(np.linalg.norm([0.04, 0.04])) + 0.005
+    t, a, b = v.idx(ins.color), v.idx(ins.base[0]), v.idx(ins.base[1])
+    p = v.cube_pos
+
+    def near(i, j):
+        return float(np.linalg.norm(p[i, :2] - p[j, :2])) <= reach
+
+    return bool(not v.grasped[[t, a, b]].any() and near(a, b) and near(t, a) and near(t, b)
+                and p[t, 2] - p[a, 2] > 0.02 and p[t, 2] - p[b, 2] > 0.02)
 
 
 if __name__ == "__main__":

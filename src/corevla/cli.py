@@ -256,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
                         "use a --seed-start disjoint from the clean demonstrations'")
     r.add_argument("--takeover-queries", type=_query_range, default=(1, 30), metavar="N|LO-HI",
                    help="the policy runs 1..N (or LO..HI) queries, drawn from the seed, before the takeover; "
-                        "with --fork-every: it runs up to HI queries and forks from query LO on")
+                        "with --fork-every: it runs up to HI queries, forking first before its LO-th query")
     r.add_argument("--fork-every", type=int, default=0, metavar="N",
                    help="with --takeover-policy: per-query expert labels instead of one takeover; before every N-th "
                         "query of the policy's rollout, record a --fork-length-step expert snippet from a snapshot "

@@ -166,6 +166,8 @@ def test_fork_snippets_label_the_policys_states_and_leave_its_rollout_alone(tmp_
     out, seed = tmp_path / "forks", 300_000
     with pytest.raises(ValueError, match="give takeover_policy"):
         record_dataset(out, 1, skills=["push"], fork_every=2)
+    with pytest.raises(ValueError, match="takeover_max_query < 1000"):
+        record_dataset(out, 1, skills=["push"], takeover_policy=str(ckpt), takeover_max_query=1000, fork_every=2)
     assert record_dataset(out, 1, skills=["push"], seed_start=seed, takeover_policy=str(ckpt), takeover_max_query=3,
                           fork_every=2, fork_length=6, object_masks=True) == {"push": 1}
     src = [json.loads(line) for line in (out / SOURCES_PATH).read_text().splitlines()]
@@ -205,3 +207,12 @@ def test_fork_snippets_label_the_policys_states_and_leave_its_rollout_alone(tmp_
     assert np.abs(state[6][:6] - at_q2[:6]).max() < min(5e-3, 0.2 * moved)  # the fork at query 0 was undone
     m = np.load(write_object_masks(out))  # each snippet has its live masks
     assert m["episode_length"].tolist() == [6, 6]
+    # training draws only the frames of a cut-off snippet whose chunk lies inside it
+    from corevla.policy.minivla.data import load_training_frames
+    from corevla.policy.minivla.train import batch_pool
+
+    q = load_training_frames(out, ("base", "wrist"), progress=False)
+    assert q.cut_snippets().tolist() == [True, True]
+    assert batch_pool([q], (), horizon=4).tolist() == [0, 1, 2, 6, 7, 8]
+    assert batch_pool([q], (), horizon=16).tolist() == [0, 6]
+    assert batch_pool([q], ()).tolist() == list(range(12))

@@ -299,6 +299,8 @@ def record_dataset(
         raise ValueError("fork snippets label a policy's states: give takeover_policy too")
     if fork_every < 0 or fork_length < 1:
         raise ValueError(f"fork_every must be >= 0 and fork_length >= 1, got {fork_every} and {fork_length}")
+    if fork_every and takeover_max_query >= FORK_STRIDE:
+        raise ValueError(f"fork snippets need takeover_max_query < {FORK_STRIDE} (episode ids), got {takeover_max_query}")
     if takeover_policy is not None:
         takeover_query(0, takeover_max_query, takeover_min_query)  # a bad range fails here, before any worker
     from corevla.data import DatasetWriter, langswitch_features

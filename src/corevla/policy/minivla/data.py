@@ -15,7 +15,9 @@ Accepted sources:
   Frames of one episode must be contiguous and in time order.
 
 The chunk target of frame i is actions i .. i+H-1 of its episode, padded with the
-episode's last action (the robot holds its final target).
+episode's last action (the robot holds its final target). A fork snippet cut off at its
+length (demos.py) did not end there: training draws only its frames with a whole chunk
+(``TrainingFrames.cut_snippets``, ``train.batch_pool``).
 """
 
 from __future__ import annotations
@@ -82,6 +84,26 @@ class TrainingFrames:
             rows = np.arange(a, b)
             for j, h in enumerate(horizons):
                 out[a:b, j * s:(j + 1) * s] = self.state[np.minimum(rows + h, b - 1)] - self.state[a:b]
+        return out
+
+    def cut_snippets(self) -> np.ndarray:
+        """[E] bool: the episodes that are fork snippets cut off at their ``fork_length``
+        (``corevla data --fork-every``), read from the dataset's sources file; a snippet
+        that ended sooner (the task succeeded) is not cut. All False for in-memory data."""
+        out = np.zeros(len(self.episode_from), bool)
+        if self.root is None or self.episode_index is None:
+            return out
+        import json
+
+        from corevla.data.schema import SOURCES_PATH
+
+        path = self.root / SOURCES_PATH
+        if not path.exists():
+            return out
+        extra = {int(r["episode_index"]): r.get("extra", {}) for r in map(json.loads, path.read_text().splitlines())}
+        for j, (i, a, b) in enumerate(zip(self.episode_index, self.episode_from, self.episode_to)):
+            e = extra.get(int(i), {})
+            out[j] = "fork_query" in e and b - a >= int(e.get("fork_length", -1))
         return out
 
     def frame_tasks(self) -> tuple[list[str], np.ndarray]:

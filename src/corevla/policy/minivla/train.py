@@ -202,11 +202,17 @@ def keypoint_mask_loss(heatmaps: torch.Tensor, targets: dict, idx: torch.Tensor)
     return (ce * w).sum() / w.sum().clamp_min(1.0)
 
 
-def batch_pool(parts: list[TrainingFrames], drop_episodes: tuple[str, ...]) -> np.ndarray:
+def batch_pool(parts: list[TrainingFrames], drop_episodes: tuple[str, ...], horizon: int | None = None) -> np.ndarray:
     """Rows of the joined sources that batches are drawn from: every frame, less the
-    episodes that ``drop_episodes`` ("SOURCE=REGEX", TrainConfig) leaves out."""
+    episodes that ``drop_episodes`` ("SOURCE=REGEX", TrainConfig) leaves out and, given the
+    chunk ``horizon``, less the last ``horizon - 1`` frames of each fork snippet cut off at
+    its length (their padded targets would teach the arm to stop where the expert went on)."""
     keep = np.ones(sum(q.num_frames for q in parts), bool)
     offsets = np.cumsum([0] + [q.num_frames for q in parts])
+    if horizon is not None:
+        for q, o in zip(parts, offsets):
+            for a, b in zip(q.episode_from[q.cut_snippets()], q.episode_to[q.cut_snippets()]):
+                keep[o + max(a + 1, b - horizon + 1) : o + b] = False
     for spec in drop_episodes:
         i, rx = parse_drop(spec)
         if i >= len(parts):
@@ -296,7 +302,7 @@ def train(
         _check_resume(resumed, cfg, fingerprint, out)
 
     # ---- frozen features (cached) and training targets
-    pool = batch_pool(parts, cfg.drop_episodes)
+    pool = batch_pool(parts, cfg.drop_episodes, mcfg.chunk_length)
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
     norm = Normalizer.fit(frames.state[pool], frames.action, chunk_idx[pool], mcfg.relative_dims)
     vis_feats = _joined([vision_feature_cache(q, mcfg, out / "cache", cfg.feature_batch, progress, f)
