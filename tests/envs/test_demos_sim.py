@@ -212,7 +212,10 @@ def test_fork_snippets_label_the_policys_states_and_leave_its_rollout_alone(tmp_
     from corevla.policy.minivla.train import batch_pool
 
     q = load_training_frames(out, ("base", "wrist"), progress=False)
-    assert q.cut_snippets().tolist() == [True, True]
+    assert [x.tolist() for x in q.fork_snippets()] == [[True, True], [True, True]]
     assert batch_pool([q], (), horizon=4).tolist() == [0, 1, 2, 6, 7, 8]
     assert batch_pool([q], (), horizon=16).tolist() == [0, 6]
     assert batch_pool([q], ()).tolist() == list(range(12))
+    assert batch_pool([q], (), horizon=4, snippet_skip=2).tolist() == [2, 8]
+    assert batch_pool([q], (), snippet_skip=4).tolist() == [4, 5, 10, 11]
+    assert batch_pool([q], (), horizon=16, snippet_skip=4).tolist() == [0, 6]  # one frame is always kept

@@ -166,12 +166,19 @@ class TrainConfig:
     # SOURCE (0-based, in --data order) whose instruction matches REGEX (re.search), e.g.
     # "0=^(stack|build) " after the expert's rule for a skill has changed
     drop_episodes: tuple[str, ...] = ()
+    # first frames of every fork snippet (demos.py) left out of the batches: the expert's
+    # re-planned trajectory starts from rest, so their targets barely lead the arm (median
+    # 0.007 rad over frames 0-3 against 0.05-0.07 over 4-11) and would teach a pause at
+    # every query. A snippet keeps at least one frame.
+    snippet_skip: int = 0
     model: MiniVLAConfig = field(default_factory=MiniVLAConfig)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "ckpt_every", "log_every", "feature_batch", "threads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"invalid TrainConfig: {name} must be >= 1, got {getattr(self, name)}")
+        if int(self.snippet_skip) < 0:
+            raise ValueError(f"invalid TrainConfig: snippet_skip must be >= 0, got {self.snippet_skip}")
         if self.lr <= 0:
             raise ValueError(f"invalid TrainConfig: lr must be > 0, got {self.lr}")
         if self.keypoint_slot0 not in ("handled", "named"):

@@ -17,7 +17,8 @@ Accepted sources:
 The chunk target of frame i is actions i .. i+H-1 of its episode, padded with the
 episode's last action (the robot holds its final target). A fork snippet cut off at its
 length (demos.py) did not end there: training draws only its frames with a whole chunk
-(``TrainingFrames.cut_snippets``, ``train.batch_pool``).
+(``TrainingFrames.fork_snippets``, ``train.batch_pool``), and may skip its first frames
+(``TrainConfig.snippet_skip``).
 """
 
 from __future__ import annotations
@@ -86,25 +87,25 @@ class TrainingFrames:
                 out[a:b, j * s:(j + 1) * s] = self.state[np.minimum(rows + h, b - 1)] - self.state[a:b]
         return out
 
-    def cut_snippets(self) -> np.ndarray:
-        """[E] bool: the episodes that are fork snippets cut off at their ``fork_length``
-        (``corevla data --fork-every``), read from the dataset's sources file; a snippet
-        that ended sooner (the task succeeded) is not cut. All False for in-memory data."""
-        out = np.zeros(len(self.episode_from), bool)
-        if self.root is None or self.episode_index is None:
-            return out
+    def fork_snippets(self) -> tuple[np.ndarray, np.ndarray]:
+        """([E] bool, [E] bool): the episodes that are fork snippets (``corevla data
+        --fork-every``), and those of them cut off at their ``fork_length`` (a snippet that
+        ended sooner, the task done, is not cut), read from the dataset's sources file. All
+        False for in-memory data."""
         import json
 
         from corevla.data.schema import SOURCES_PATH
 
-        path = self.root / SOURCES_PATH
-        if not path.exists():
-            return out
-        extra = {int(r["episode_index"]): r.get("extra", {}) for r in map(json.loads, path.read_text().splitlines())}
+        snip, cut = np.zeros(len(self.episode_from), bool), np.zeros(len(self.episode_from), bool)
+        if self.root is None or self.episode_index is None or not (self.root / SOURCES_PATH).exists():
+            return snip, cut
+        lines = (self.root / SOURCES_PATH).read_text().splitlines()
+        extra = {int(r["episode_index"]): r.get("extra", {}) for r in map(json.loads, lines)}
         for j, (i, a, b) in enumerate(zip(self.episode_index, self.episode_from, self.episode_to)):
             e = extra.get(int(i), {})
-            out[j] = "fork_query" in e and b - a >= int(e.get("fork_length", -1))
-        return out
+            snip[j] = "fork_query" in e
+            cut[j] = snip[j] and b - a >= int(e.get("fork_length", -1))
+        return snip, cut
 
     def frame_tasks(self) -> tuple[list[str], np.ndarray]:
         """Unique instructions (sorted) and the task id [N] of every frame."""

@@ -202,17 +202,22 @@ def keypoint_mask_loss(heatmaps: torch.Tensor, targets: dict, idx: torch.Tensor)
     return (ce * w).sum() / w.sum().clamp_min(1.0)
 
 
-def batch_pool(parts: list[TrainingFrames], drop_episodes: tuple[str, ...], horizon: int | None = None) -> np.ndarray:
+def batch_pool(parts: list[TrainingFrames], drop_episodes: tuple[str, ...], horizon: int | None = None,
+               snippet_skip: int = 0) -> np.ndarray:
     """Rows of the joined sources that batches are drawn from: every frame, less the
-    episodes that ``drop_episodes`` ("SOURCE=REGEX", TrainConfig) leaves out and, given the
+    episodes that ``drop_episodes`` ("SOURCE=REGEX", TrainConfig) leaves out; given the
     chunk ``horizon``, less the last ``horizon - 1`` frames of each fork snippet cut off at
-    its length (their padded targets would teach the arm to stop where the expert went on)."""
+    its length (their padded targets would teach the arm to stop where the expert went on);
+    and less the first ``snippet_skip`` frames of every fork snippet (TrainConfig)."""
     keep = np.ones(sum(q.num_frames for q in parts), bool)
     offsets = np.cumsum([0] + [q.num_frames for q in parts])
-    if horizon is not None:
+    if horizon is not None or snippet_skip:
         for q, o in zip(parts, offsets):
-            for a, b in zip(q.episode_from[q.cut_snippets()], q.episode_to[q.cut_snippets()]):
-                keep[o + max(a + 1, b - horizon + 1) : o + b] = False
+            snip, cut = q.fork_snippets()
+            for a, b, c in zip(q.episode_from[snip], q.episode_to[snip], cut[snip]):
+                last = max(a + 1, b - horizon + 1) if c and horizon is not None else b  # one past the last kept
+                keep[o + a : o + min(a + snippet_skip, last - 1)] = False
+                keep[o + last : o + b] = False
     for spec in drop_episodes:
         i, rx = parse_drop(spec)
         if i >= len(parts):
@@ -302,7 +307,7 @@ def train(
         _check_resume(resumed, cfg, fingerprint, out)
 
     # ---- frozen features (cached) and training targets
-    pool = batch_pool(parts, cfg.drop_episodes, mcfg.chunk_length)
+    pool = batch_pool(parts, cfg.drop_episodes, mcfg.chunk_length, cfg.snippet_skip)
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
     norm = Normalizer.fit(frames.state[pool], frames.action, chunk_idx[pool], mcfg.relative_dims)
     vis_feats = _joined([vision_feature_cache(q, mcfg, out / "cache", cfg.feature_batch, progress, f)
@@ -477,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="leave out the episodes of --data source DIR whose instruction matches REGEX "
                     "(Python re.search), e.g. after the expert's rule for a skill changed: "
                     "'W/demos40=^(stack|build) ' (the frames stay in the feature caches)")
+    ap.add_argument("--snippet-skip", type=int, default=d.snippet_skip, metavar="N",
+                    help="leave the first N frames of every fork snippet out of the batches (the expert's "
+                    "re-planned trajectory starts from rest there; default 0)")
     ap.add_argument("--init-from", default=None,
                     help="start a fresh run from this checkpoint's matching tensors (warm start)")
     ap.add_argument("--no-progress", action="store_true")
@@ -519,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(
         steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed,
         ckpt_every=args.ckpt_every, threads=args.threads, model=model, keypoint_mask_weight=args.keypoint_mask_weight,
-        keypoint_slot0=args.keypoint_slot0,
+        keypoint_slot0=args.keypoint_slot0, snippet_skip=args.snippet_skip,
     )
     try:
         cfg = replace(cfg, drop_episodes=_drop_specs(args.drop, args.data))
