@@ -50,7 +50,9 @@ def test_maniskill_pyramid_needs_the_top_cube_up_on_adjacent_bases():
 
     assert maniskill_pyramid(view(pos), ins)
     assert not maniskill_pyramid(view(pos, held=("red",)), ins)
-    far = pos.copy(); far[2, 1] = 0.07  # bases 7 cm apart
+    far = pos.copy()
+    far[2, 1] = 0.07  # bases 7 cm apart
     assert not maniskill_pyramid(view(far), ins)
-    low = pos.copy(); low[0] = [0.1, 0.0, 0.02]  # the top cube on the table
+    low = pos.copy()
+    low[0] = [0.1, 0.0, 0.02]  # the top cube on the table
     assert not maniskill_pyramid(view(low), ins)
