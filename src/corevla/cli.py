@@ -132,7 +132,7 @@ def cmd_data(a: argparse.Namespace) -> int:
         Path(a.out), a.episodes_per_skill, _csv(a.skills), workers=a.workers, seed_start=a.seed_start,
         camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries[1],
         object_masks=a.object_masks, takeover_min_query=a.takeover_queries[0],
-        fork_every=a.fork_every, fork_length=a.fork_length,
+        fork_every=a.fork_every, fork_length=a.fork_length, fork_sticky=a.fork_sticky,
     )
     print(f"clean episodes per skill: {counts}; dataset at {a.out}")
     if a.object_masks:
@@ -263,6 +263,9 @@ def main(argv: list[str] | None = None) -> int:
                         "of the scene and undo it")
     r.add_argument("--fork-length", type=int, default=32, metavar="L",
                    help="steps of each fork snippet (default 32)")
+    r.add_argument("--fork-sticky", action="store_true",
+                   help="every fork of a rollout sends a pyramid's second base to the face of the first chosen at "
+                        "the reset scene, so that the forks agree (default: the face it looks at from where it is)")
     r.set_defaults(fn=cmd_data)
 
     c = sub.add_parser("calibrate", help="fit a detection bank from successful rollouts of a policy")

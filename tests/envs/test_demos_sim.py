@@ -219,3 +219,29 @@ def test_fork_snippets_label_the_policys_states_and_leave_its_rollout_alone(tmp_
     assert batch_pool([q], (), horizon=4, snippet_skip=2).tolist() == [2, 8]
     assert batch_pool([q], (), snippet_skip=4).tolist() == [4, 5, 10, 11]
     assert batch_pool([q], (), horizon=16, snippet_skip=4).tolist() == [0, 6]  # one frame is always kept
+
+
+def test_a_face_hint_sends_the_second_base_to_that_face_and_sticky_forks_use_it(env):
+    """ScriptedExpert(face_hint=): a pyramid's second base goes on the anchor's face closest
+    to the hint (at seed 2 every face is free, so the opposite hint gives the opposite
+    face); record_fork_snippets(sticky=True) runs its forks with the reset scene's face."""
+    from corevla.envs.langswitch.demos import record_fork_snippets
+    from corevla.envs.langswitch.expert import ScriptedExpert
+    from corevla.envs.langswitch.pairs import draw_instructions
+    from corevla.envs.langswitch.planner import Planner
+    from corevla.policy.minivla import MiniVLAPolicy
+
+    ins = draw_instructions(2, "stack")[0]
+    env.reset(2, ins)
+    face = ScriptedExpert(env, ins).base_face()
+    assert np.allclose(ScriptedExpert(env, ins, face_hint=face).base_face(), face)
+    assert ScriptedExpert(env, ins, face_hint=-face).base_face() @ face < -0.99
+    from corevla.envs.langswitch.env import LangSwitchEnv
+
+    env128 = LangSwitchEnv(camera_size=128)  # the policy's resolution
+    try:
+        snippets, _, reason = record_fork_snippets(env128, Planner(env128), "stack", 2, MiniVLAPolicy.untrained(seed=0),
+                                                   every=1, length=3, max_query=2, sticky=True)
+    finally:
+        env128.close()
+    assert [q for q, _, _ in snippets] == [0, 1] and all(len(f["action"]) == 3 for _, f, _ in snippets), reason

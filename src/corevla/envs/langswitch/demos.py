@@ -119,11 +119,13 @@ def record_episode(
 
 def record_fork_snippets(
     env, planner, skill: str, seed: int, policy, every: int, length: int, max_query: int, masks: bool = False,
-    min_query: int = 1,
+    min_query: int = 1, sticky: bool = False,
 ) -> tuple[list[tuple[int, dict, FrameMasks | None]], str, str]:
     """The policy runs up to ``max_query`` queries (or to success) from the seed's scene;
     before queries ``min_query - 1``, ``min_query - 1 + every``, ... a ``length``-step expert
-    snippet is recorded from a snapshot and undone (module docstring). Returns ([(query,
+    snippet is recorded from a snapshot and undone (module docstring). ``sticky``: every
+    fork's expert sends a pyramid's second base to the face chosen at the reset scene
+    (``ScriptedExpert.base_face``), so that the forks of one rollout agree. Returns ([(query,
     frames, masks or None)], instruction text, reason when there are none)."""
     from corevla.bench.controllers import PolicyController
     from corevla.envs.langswitch.expert import ScriptedExpert
@@ -134,13 +136,14 @@ def record_fork_snippets(
         raise ValueError(f"fork_every and fork_length must be >= 1, got {every} and {length}")
     ins = draw_instructions(seed, skill)[0]
     env.reset(seed, ins)
+    hint = ScriptedExpert(env, ins, planner).base_face() if sticky and skill == "stack" else None
     ctrl = PolicyController(policy)
     ctrl.start(env, ins, seed)
     snippets, failures = [], []
     for q in range(max_query):
         if q >= min_query - 1 and (q - min_query + 1) % every == 0:
             snap = env.snapshot()
-            expert = ScriptedExpert(env, ins, planner, attempts=1)
+            expert = ScriptedExpert(env, ins, planner, attempts=1, face_hint=hint)
             fm = FrameMasks(ins) if masks else None
             cols: dict[str, list] = {"base": [], "wrist": [], "state": [], "action": []}
             for _ in range(length):
@@ -197,7 +200,7 @@ def recording_lock(staging: Path) -> Iterator[None]:
 
 
 def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0,
-                 masks: bool = False, min_query: int = 1, fork: tuple[int, int] | None = None) -> None:
+                 masks: bool = False, min_query: int = 1, fork: tuple[int, int, bool] | None = None) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -252,10 +255,10 @@ def fork_episode_id(skill: str, seed: int, query: int) -> int:
 
 
 def _work_forks(skill: str, seed: int) -> tuple[str, int, bool, str, int]:
-    every, length = _W["fork"]
+    every, length, sticky = _W["fork"]
     snippets, text, reason = record_fork_snippets(
         _W["env"], _W["planner"], skill, seed, _W["policy"], every, length, _W["max_query"],
-        masks=_W["masks"], min_query=_W["min_query"])
+        masks=_W["masks"], min_query=_W["min_query"], sticky=sticky)
     from corevla.envs.langswitch.object_masks import part_path
 
     n = 0
@@ -263,7 +266,7 @@ def _work_forks(skill: str, seed: int) -> tuple[str, int, bool, str, int]:
         if fm is not None:
             fm.save(part_path(_W["root"], skill, seed, fork=q))
         extra = dict(skill=skill, seed=seed, takeover_policy=_W["policy"].metadata.name, fork_query=q,
-                     fork_length=length)
+                     fork_length=length, fork_sticky=sticky)
         _W["writer"].add_episode(frames, text, episode_id=fork_episode_id(skill, seed, q), extra=extra)
         n += len(frames["action"])
     return skill, seed, bool(snippets), reason, n
@@ -283,6 +286,7 @@ def record_dataset(
     takeover_min_query: int = 1,
     fork_every: int = 0,
     fork_length: int = 32,
+    fork_sticky: bool = False,
 ) -> dict:
     """Record (or resume recording) demonstrations into ``out``; returns counts per skill.
 
@@ -294,7 +298,8 @@ def record_dataset(
     ``object_masks.write_object_masks``).
     fork_every: with ``takeover_policy``, record fork snippets of ``fork_length`` steps
     before every ``fork_every``-th query instead (module docstring); an episode counted is
-    one policy rollout with at least one snippet."""
+    one policy rollout with at least one snippet; ``fork_sticky``: see
+    :func:`record_fork_snippets`."""
     if fork_every and takeover_policy is None:
         raise ValueError("fork snippets label a policy's states: give takeover_policy too")
     if fork_every < 0 or fork_length < 1:
@@ -351,7 +356,7 @@ def record_dataset(
         jobs = plan_round()
         ctx = mp.get_context("spawn")
         init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks, takeover_min_query,
-                (fork_every, fork_length) if fork_every else None)
+                (fork_every, fork_length, fork_sticky) if fork_every else None)
         pool = ctx.Pool(workers, initializer=guarded_worker_init, initargs=(_init_worker, *init)) if workers > 1 else None
         if pool is None:
             _init_worker(*init)

@@ -25,9 +25,15 @@ BASE_GAP = 0.008  # gap between the two base cubes of a pyramid
 class ScriptedExpert:
     """Iterator of 7-D actions that accomplishes ``instruction`` from the current state."""
 
-    def __init__(self, env: LangSwitchEnv, instruction: Instruction, planner: Planner | None = None, attempts: int = 3):
+    def __init__(self, env: LangSwitchEnv, instruction: Instruction, planner: Planner | None = None, attempts: int = 3,
+                 face_hint: np.ndarray | None = None):
+        """``face_hint``: a world xy direction; a pyramid's second base then goes on the
+        anchor's face closest to it rather than the face towards the mover (fork snippets,
+        demos.py, give every fork of one rollout the :meth:`base_face` of its reset scene,
+        so that their labels agree where the second base goes)."""
         self.env = env
         self.ins = instruction
+        self.face_hint = None if face_hint is None else np.asarray(face_hint, dtype=np.float64)
         self.prims = Primitives(env, planner)
         self.attempts = attempts
         self.failures: list[str] = []
@@ -127,7 +133,8 @@ class ScriptedExpert:
                 yield from self._set_aside(c)
         # 2) put the mover beside the anchor base (same yaw, gap BASE_GAP)
         if not self._bases_adjacent(a, b):
-            target, axis = self._beside(anchor, mover)
+            hint = None if self.face_hint is None else (self.face_hint if mover == b else -self.face_hint)
+            target, axis = self._beside(anchor, mover, hint)
             # fingers across the base line, so opening them does not touch the anchor
             perp = np.array([-axis[1], axis[0]])
             res = yield from self.prims.pick_and_place(mover, target, closing=perp, retries=1, eps_verify=0.01)
@@ -149,18 +156,24 @@ class ScriptedExpert:
         sep = np.linalg.norm(view.cube_pos[view.idx(a), :2] - view.cube_pos[view.idx(b), :2])
         return bool(2 * L.CUBE_HALF <= sep <= 2 * L.CUBE_HALF + 0.012)
 
-    def _beside(self, anchor: str, mover: str) -> tuple[np.ndarray, np.ndarray]:
+    def base_face(self) -> np.ndarray:
+        """The world xy direction from base a to where base b would go now (a pyramid)."""
+        a, b = self.ins.base
+        return self._beside(a, b, self.face_hint)[1]
+
+    def _beside(self, anchor: str, mover: str, hint: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The spot next to ``anchor`` on its face towards ``mover`` (where the mover is now,
         on the table or in the hand), and that face's normal. Preferred in this order: a
         spot no farther from the robot than the spawn region (a top cube placed farther out
         makes the planner swing the arm round), clear of the other cubes, on the face the
         mover looks at (its normal closest to the anchor-to-mover direction). The choice
-        depends only on what both cameras show, and the carry is the shortest one."""
+        depends only on what both cameras show, and the carry is the shortest one. With
+        ``hint``, the face whose normal is closest to ``hint`` comes third instead."""
         view = self.env.view()
         p = view.cube_pos[view.idx(anchor)]
         yaw = _yaw_of(view.cube_quat[view.idx(anchor)])
         d = 2 * L.CUBE_HALF + BASE_GAP
-        towards = view.cube_pos[view.idx(mover), :2] - p[:2]
+        towards = view.cube_pos[view.idx(mover), :2] - p[:2] if hint is None else np.asarray(hint, dtype=np.float64)
         towards = towards / max(float(np.linalg.norm(towards)), 1e-9)
         axes = [np.array([np.cos(yaw + k * np.pi / 2), np.sin(yaw + k * np.pi / 2)]) for k in range(4)]
         others = [view.cube_pos[view.idx(c), :2] for c in view.colors if c not in (anchor, mover)]
