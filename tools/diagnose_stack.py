@@ -81,8 +81,8 @@ def main(argv=None) -> None:
             stage = "wrong cube first"
         else:
             stage = "none grasped"
-        row = dict(seed=seed, instruction=ins.text, success=rec["success"], maniskill_pyramid=loose, steps=rec["steps"], stage=stage,
-                   grasp_sequence="".join(seq), releases=trace["releases"])
+        row = dict(seed=seed, instruction=ins.text, success=rec["success"], maniskill_pyramid=loose,
+                   steps=rec["steps"], stage=stage, grasp_sequence="".join(seq), releases=trace["releases"])
         rows.append(row)
         tqdm.write(f"{seed} {stage:18s} grasps {row['grasp_sequence'] or '-':8s} "
                    + " ".join(f"{r['cube']}@{r['step']}:sep{r['base_sep_cm']}/top{r['top_off_cm']}" for r in trace["releases"][:6]))
@@ -101,7 +101,9 @@ def maniskill_pyramid(v, ins) -> bool:
     the top cube within that of both and more than 2 cm above both, nothing held. Looser
     than LangSwitch's (skills.py: bases 3.8-5.5 cm apart, top within 1.5 cm of their
     midpoint); reported beside it, never counted as success."""
-    reach = float(np.linalg.norm([0.04, 0.04])) + 0.005
+    from corevla.envs.langswitch import layout as L
+
+    reach = float(np.hypot(2 * L.CUBE_HALF, 2 * L.CUBE_HALF)) + 0.005
     t, a, b = v.idx(ins.color), v.idx(ins.base[0]), v.idx(ins.base[1])
     p = v.cube_pos
 

@@ -3,7 +3,7 @@
 See `corevla.data.lerobot_v3` for the overview and docs/dataset.md for the layout.
 """
 
-from corevla.data.reader import LoadedDataset, iter_episodes, load_dataset
+from corevla.data.reader import LoadedDataset, iter_episodes, load_dataset, read_sources
 from corevla.data.schema import (
     CODEBASE_VERSION,
     DatasetFormatError,
@@ -27,6 +27,7 @@ __all__ = [
     "iter_episodes",
     "langswitch_features",
     "load_dataset",
+    "read_sources",
     "scan_staging",
     "validate",
     "vector_feature",

@@ -18,6 +18,7 @@ from corevla.data import stats as st
 from corevla.data.schema import (
     CODEBASE_VERSION,
     INFO_PATH,
+    SOURCES_PATH,
     STATS_PATH,
     TASKS_PATH,
     DatasetFormatError,
@@ -65,6 +66,16 @@ def _read_tasks(root: Path) -> list[str]:
     names = list(df.index) if "task" not in df.columns else list(df["task"])
     order = np.argsort(df["task_index"].to_numpy())
     return [str(names[j]) for j in order]
+
+
+def read_sources(root: str | Path) -> dict[int, dict] | None:
+    """Dataset episode index -> its recording's extras (skill, seed, takeover or fork
+    fields), from ``meta/corevla_sources.jsonl``; None for a dataset without that file
+    (not consolidated by corevla)."""
+    path = Path(root) / SOURCES_PATH
+    if not path.exists():
+        return None
+    return {int(r["episode_index"]): r.get("extra", {}) for r in map(json.loads, path.read_text().splitlines())}
 
 
 def _read_stats(root: Path) -> dict[str, dict[str, np.ndarray]]:

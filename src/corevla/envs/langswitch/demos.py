@@ -21,8 +21,8 @@ its queries the simulator state is saved, a fresh scripted expert plans from tha
 runs ``fork_length`` steps, which are recorded as one short episode, and the state is
 restored (``LangSwitchEnv.snapshot``) so that the policy goes on from where it was. One
 rollout labels many of the policy's own states, where a takeover labels one. A snippet
-whose expert reports a failure is dropped; the last ``H - 1`` chunk targets of a snippet
-are padded with its last action, as at any episode's end (data.py).
+whose expert reports a failure is dropped. A snippet cut off at ``fork_length`` did not end
+there, so training draws only its frames whose chunk lies inside it (minivla data.py).
 """
 
 from __future__ import annotations
@@ -90,31 +90,39 @@ def record_episode(
                 return None, ins.text, "the policy succeeded before the takeover", None
     expert = ScriptedExpert(env, ins, planner, attempts=1)
     fm = FrameMasks(ins) if masks else None
-    base, wrist, state, action = [], [], [], []
-    for _ in range(cap):
-        obs = env.observe(with_frames=masks)
+    frames, succeeded = _expert_frames(env, expert, cap, fm)
+    if expert.failures:
+        return None, ins.text, "expert failure: " + "; ".join(expert.failures), None
+    if not succeeded:
+        return None, ins.text, f"no success within {cap} steps", None
+    return frames, ins.text, "", fm
+
+
+def _expert_frames(env, expert, steps: int, fm: FrameMasks | None) -> tuple[dict, bool]:
+    """Run ``expert`` for up to ``steps`` control steps, rendering both cameras at each
+    (and adding ``fm``'s masks); it stops early at success or at an expert failure
+    (``expert.failures``). Returns (the frames in the dataset's columns, succeeded)."""
+    cols: dict[str, list] = {"base": [], "wrist": [], "state": [], "action": []}
+    succeeded = False
+    for _ in range(steps):
+        obs = env.observe(with_frames=fm is not None)
         a = next(expert)
         if fm is not None:
             fm.add(obs, expert.prims.handling)
-        base.append(obs.images["base"])
-        wrist.append(obs.images["wrist"])
-        state.append(obs.state)
-        action.append(a)
+        for k, v in (("base", obs.images["base"]), ("wrist", obs.images["wrist"]), ("state", obs.state), ("action", a)):
+            cols[k].append(v)
         if env.step(a):
+            succeeded = True
             break
         if expert.failures:
-            return None, ins.text, "expert failure: " + "; ".join(expert.failures), None
-    else:
-        return None, ins.text, f"no success within {cap} steps", None
-    if expert.failures:
-        return None, ins.text, "expert failure: " + "; ".join(expert.failures), None
+            break
     frames = {
-        "observation.images.base": np.stack(base),
-        "observation.images.wrist": np.stack(wrist),
-        "observation.state": np.stack(state).astype(np.float32),
-        "action": np.stack(action).astype(np.float32),
+        "observation.images.base": np.stack(cols["base"]),
+        "observation.images.wrist": np.stack(cols["wrist"]),
+        "observation.state": np.stack(cols["state"]).astype(np.float32),
+        "action": np.stack(cols["action"]).astype(np.float32),
     }
-    return frames, ins.text, "", fm
+    return frames, succeeded
 
 
 def record_fork_snippets(
@@ -145,28 +153,11 @@ def record_fork_snippets(
             snap = env.snapshot()
             expert = ScriptedExpert(env, ins, planner, attempts=1, face_hint=hint)
             fm = FrameMasks(ins) if masks else None
-            cols: dict[str, list] = {"base": [], "wrist": [], "state": [], "action": []}
-            for _ in range(length):
-                obs = env.observe(with_frames=masks)
-                a = next(expert, None)
-                if a is None or expert.failures:
-                    break
-                if fm is not None:
-                    fm.add(obs, expert.prims.handling)
-                for k, v in (("base", obs.images["base"]), ("wrist", obs.images["wrist"]),
-                             ("state", obs.state), ("action", a)):
-                    cols[k].append(v)
-                if env.step(a):
-                    break
+            frames, _ = _expert_frames(env, expert, length, fm)
             if expert.failures:
                 failures.append(f"query {q}: " + "; ".join(expert.failures))
-            elif cols["action"]:
-                snippets.append((q, {
-                    "observation.images.base": np.stack(cols["base"]),
-                    "observation.images.wrist": np.stack(cols["wrist"]),
-                    "observation.state": np.stack(cols["state"]).astype(np.float32),
-                    "action": np.stack(cols["action"]).astype(np.float32),
-                }, fm))
+            else:
+                snippets.append((q, frames, fm))
             env.restore(snap)
         if any(env.step(ctrl.act()) for _ in range(ctrl.n_exec)):
             break

@@ -173,7 +173,7 @@ class ScriptedExpert:
         p = view.cube_pos[view.idx(anchor)]
         yaw = _yaw_of(view.cube_quat[view.idx(anchor)])
         d = 2 * L.CUBE_HALF + BASE_GAP
-        towards = view.cube_pos[view.idx(mover), :2] - p[:2] if hint is None else np.asarray(hint, dtype=np.float64)
+        towards = view.cube_pos[view.idx(mover), :2] - p[:2] if hint is None else hint
         towards = towards / max(float(np.linalg.norm(towards)), 1e-9)
         axes = [np.array([np.cos(yaw + k * np.pi / 2), np.sin(yaw + k * np.pi / 2)]) for k in range(4)]
         others = [view.cube_pos[view.idx(c), :2] for c in view.colors if c not in (anchor, mover)]

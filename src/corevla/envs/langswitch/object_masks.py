@@ -35,7 +35,6 @@ Two ways to get them, one file ``DIR/object_masks.npz`` either way:
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -122,12 +121,13 @@ def part_path(root: Path, skill: str, seed: int, fork: int | None = None) -> Pat
 
 def _sources(root: Path) -> dict[int, dict]:
     """Dataset episode index -> its recording's extras (skill, seed, ...)."""
+    from corevla.data import read_sources
     from corevla.data.schema import SOURCES_PATH
 
-    src_file = root / SOURCES_PATH
-    if not src_file.exists():
-        raise FileNotFoundError(f"{src_file} not found: masks need a dataset written by `corevla data langswitch`")
-    return {int(r["episode_index"]): r["extra"] for r in map(json.loads, src_file.read_text().splitlines())}
+    by_episode = read_sources(root)
+    if by_episode is None:
+        raise FileNotFoundError(f"{root / SOURCES_PATH} not found: masks need a dataset written by `corevla data langswitch`")
+    return by_episode
 
 
 def join_frame_masks(dataset: str | Path, out: str | Path) -> Path | None:

@@ -92,15 +92,12 @@ class TrainingFrames:
         --fork-every``), and those of them cut off at their ``fork_length`` (a snippet that
         ended sooner, the task done, is not cut), read from the dataset's sources file. All
         False for in-memory data."""
-        import json
-
-        from corevla.data.schema import SOURCES_PATH
+        from corevla.data import read_sources
 
         snip, cut = np.zeros(len(self.episode_from), bool), np.zeros(len(self.episode_from), bool)
-        if self.root is None or self.episode_index is None or not (self.root / SOURCES_PATH).exists():
+        extra = None if self.root is None or self.episode_index is None else read_sources(self.root)
+        if extra is None:
             return snip, cut
-        lines = (self.root / SOURCES_PATH).read_text().splitlines()
-        extra = {int(r["episode_index"]): r.get("extra", {}) for r in map(json.loads, lines)}
         for j, (i, a, b) in enumerate(zip(self.episode_index, self.episode_from, self.episode_to)):
             e = extra.get(int(i), {})
             snip[j] = "fork_query" in e
