@@ -75,6 +75,55 @@ def test_put_down_releases_a_held_cube_where_it_is(env, planner):
     assert abs(p[2] - L.CUBE_HALF) < 0.005 and np.linalg.norm(p[:2] - held_xy) < 0.02
 
 
+def _approach_top(env, actions, g0):
+    """Step a grasp or release until its gripper command leaves ``g0`` (the approach is
+    over), and return the highest TCP z on the way; ``run`` finishes the generator."""
+    top = float(env.tcp_pose().p[2])
+    for a in actions:
+        env.step(a)
+        if abs(a[6] - g0) > 1e-6:
+            return top
+        top = max(top, float(env.tcp_pose().p[2]))
+    raise AssertionError("the gripper command never changed")
+
+
+def test_grasp_and_release_from_close_by_correct_in_place_without_retreating(env, planner):
+    """A lowered TCP a few cm from a grasp or release point (where a policy hands over or a
+    fork snippet starts) is brought over it at about its height, not lifted to transit
+    height first (fork labels that retreat teach a policy to hover); from transit height
+    the approach is the clean demonstrations' one, through SAFE_Z."""
+    from corevla.envs.langswitch.planner import run
+    from corevla.envs.langswitch.primitives import GRIPPER_CLOSED, GRIPPER_OPEN, SAFE_Z, Primitives
+
+    env.reset(6)
+    prims = Primitives(env, planner)
+    color = env.layout.colors[2]
+    p = env.scene_state().objects[color].position
+    closing = prims.pl.current_closing()
+    run(env, prims.transit(p[:2] + [0.03, 0.0], closing, GRIPPER_OPEN))
+    run(env, prims.pl.move_to(prims.pl.down_pose(p + [0.03, 0.0, 0.05], closing), GRIPPER_OPEN))
+    grasp = prims.grasp(color)
+    assert _approach_top(env, grasp, GRIPPER_OPEN) < 0.09
+    assert run(env, grasp) is True and prims.holding() == color
+
+    target = np.array([p[0] - 0.06, p[1], L.CUBE_HALF])
+    run(env, prims.pl.move_to(prims.pl.down_pose([target[0] + 0.03, target[1], 0.07], prims.pl.current_closing()), GRIPPER_CLOSED))
+    release = prims.release_at(color, target)
+    assert _approach_top(env, release, GRIPPER_CLOSED) < 0.09
+    run(env, release)
+    placed = env.scene_state().objects[color].position
+    assert np.linalg.norm(placed[:2] - target[:2]) < 0.015 and prims.holding() is None
+
+    # from transit height, and from farther than NEAR_XY, the approach goes through SAFE_Z
+    assert run(env, prims.grasp(color)) is True
+    far = target + [0.0, 0.08, 0.0]
+    run(env, prims.pl.move_to(prims.pl.down_pose([*target[:2], 0.07], prims.pl.current_closing()), GRIPPER_CLOSED))
+    release = prims.release_at(color, far)
+    assert _approach_top(env, release, GRIPPER_CLOSED) >= SAFE_Z - 0.01
+    run(env, release)
+    assert np.linalg.norm(env.scene_state().objects[color].position[:2] - far[:2]) < 0.015
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("skill", SKILLS)
 def test_expert_solves_every_skill(env, planner, skill):

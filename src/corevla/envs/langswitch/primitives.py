@@ -25,6 +25,8 @@ HOVER = 0.07  # approach height above a grasp or release point
 GRASP_STEPS = 10
 RELEASE_STEPS = 8
 FINGER_CLEARANCE = 0.035  # finger-to-other-cube-centre distance (xy) a grasp axis must keep
+NEAR_XY = 0.05  # a grasp or release point this close (xy) to a lowered TCP is approached directly
+ALIGNED_XY = 0.01  # ... and from this close, the TCP goes straight down to it
 
 
 @dataclass
@@ -84,6 +86,26 @@ class Primitives:
         yield from self.lift(z, gripper)
         yield from self.pl.move_to(self.pl.down_pose([xy[0], xy[1], z], closing), gripper)
 
+    def approach(self, goal: np.ndarray, closing: np.ndarray, gripper: float, hover: float, floor: float) -> Actions:
+        """Bring the TCP above ``goal`` (xyz), ready for the final straight descent to it.
+
+        From transit height, or from a lowered TCP farther than ``NEAR_XY`` (xy): lift,
+        transit, and go down to ``hover`` above the goal (the clean demonstrations). From a
+        lowered TCP near the goal (a policy handed over or forked close to a grasp or a
+        release) it corrects in place instead: over to above the goal at its current
+        height, kept between ``floor`` and ``hover`` above the goal, or nothing when already
+        within ``ALIGNED_XY``. Labels of such states then say "come closer", not "retreat
+        to transit height and come back", whose loop a policy trained on them follows.
+        """
+        tcp = self.pl.tcp().p
+        off = float(np.linalg.norm(tcp[:2] - goal[:2]))
+        if tcp[2] >= SAFE_Z - 0.01 or off > NEAR_XY:
+            yield from self.transit(goal[:2], closing, gripper)
+            yield from self.pl.move_to(self.pl.down_pose([*goal[:2], goal[2] + hover], closing), gripper)
+        elif off > ALIGNED_XY:
+            z = float(np.clip(tcp[2], goal[2] + floor, goal[2] + hover))
+            yield from self.pl.move_to(self.pl.down_pose([*goal[:2], z], closing), gripper)
+
     def grasp_axis(self, color: str) -> np.ndarray:
         """Finger axis for a top-down grasp: the current one (no wrist turn; closing
         squares a turned cube to the fingers), unless its fingers would come within
@@ -113,9 +135,9 @@ class Primitives:
         """Top-down grasp of a cube; returns True when the gripper holds it."""
         p, q = self.cube_pose(color)
         closing = self.grasp_axis(color)
-        yield from self.transit(p[:2], closing, GRIPPER_OPEN)
-        yield from self.pl.move_to(self.pl.down_pose(p + [0, 0, HOVER], closing), GRIPPER_OPEN)
-        yield from self.pl.move_to(self.pl.down_pose(p + [0, 0, 0.002], closing), GRIPPER_OPEN)
+        goal = p + [0, 0, 0.002]
+        yield from self.approach(goal, closing, GRIPPER_OPEN, hover=HOVER, floor=0.03)
+        yield from self.pl.move_to(self.pl.down_pose(goal, closing), GRIPPER_OPEN)
         yield from self.pl.gripper(GRIPPER_CLOSED, GRASP_STEPS, start=GRIPPER_OPEN)
         yield from self.lift(SAFE_Z, GRIPPER_CLOSED)
         return self.holding() == color
@@ -134,8 +156,7 @@ class Primitives:
             closing = self.pl.current_closing()
         goal_tcp = np.asarray(target, dtype=np.float64) - offset
         goal_tcp[2] = target[2] - offset[2] + drop
-        yield from self.transit(goal_tcp[:2], closing, GRIPPER_CLOSED)
-        yield from self.pl.move_to(self.pl.down_pose([*goal_tcp[:2], goal_tcp[2] + HOVER * 0.6], closing), GRIPPER_CLOSED)
+        yield from self.approach(goal_tcp, closing, GRIPPER_CLOSED, hover=HOVER * 0.6, floor=0.025)
         yield from self.pl.move_to(self.pl.down_pose(goal_tcp, closing), GRIPPER_CLOSED)
         yield from self.pl.gripper(GRIPPER_OPEN, RELEASE_STEPS, start=GRIPPER_CLOSED)
         yield from self.lift(SAFE_Z, GRIPPER_OPEN)
