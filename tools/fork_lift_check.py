@@ -4,7 +4,8 @@ A snippet starts where the policy was. If the scripted expert's first move from 
 TCP is a climb back to transit height, the labels teach the policy to back off near a
 cube or a release spot, and it hovers. This counts, per dataset, the snippets that start
 with the TCP below ``--low`` and climb at least ``--rise`` within ``--frames`` frames (TCP
-by forward kinematics of the recorded joint state).
+by forward kinematics of the recorded joint state), counted only until the gripper first
+opens or closes (a lift after a grasp or a release is not a retreat).
 
     .venv/bin/python tools/fork_lift_check.py /root/corevla-data/forks_r12 /root/corevla-data/forks_r14
 """
@@ -23,10 +24,17 @@ def tcp_heights(states: np.ndarray, arm) -> np.ndarray:
     return np.array([arm.tcp_pose(q)[2, 3] for q in states])
 
 
-def climbs(z: np.ndarray, low: float, rise: float, frames: int) -> tuple[bool, bool]:
-    """(starts below ``low``, climbs >= ``rise`` above its start within ``frames`` frames)."""
+def climbs(z: np.ndarray, low: float, rise: float, frames: int, gripper: np.ndarray | None = None) -> tuple[bool, bool]:
+    """(starts below ``low``, climbs >= ``rise`` above its start within ``frames`` frames).
+
+    With ``gripper`` (the recorded opening), the window also ends where the opening first
+    changes by more than 0.1: the lift after a grasp or a release is not a retreat."""
     starts_low = bool(z[0] < low)
-    return starts_low, starts_low and bool(z[:frames].max() - z[0] >= rise)
+    n = min(frames, len(z))
+    if gripper is not None:
+        moved = np.flatnonzero(np.abs(np.asarray(gripper[:n]) - gripper[0]) > 0.1)
+        n = int(moved[0]) if moved.size else n
+    return starts_low, starts_low and n > 0 and bool(z[:n].max() - z[0] >= rise)
 
 
 def count(root: str, arm, low: float, rise: float, frames: int) -> dict:
@@ -40,7 +48,7 @@ def count(root: str, arm, low: float, rise: float, frames: int) -> dict:
         t = pq.read_table(f, columns=["episode_index", "frame_index", "observation.state"]).to_pandas()
         for _, g in t.groupby("episode_index"):
             s = np.stack(g.sort_values("frame_index")["observation.state"].to_numpy())[:frames]
-            lo, up = climbs(tcp_heights(s, arm), low, rise, frames)
+            lo, up = climbs(tcp_heights(s, arm), low, rise, frames, gripper=s[:, 6])
             n, n_low, n_climb = n + 1, n_low + lo, n_climb + up
     return dict(snippets=n, start_low=n_low, climb=n_climb)
 
@@ -60,7 +68,7 @@ def main(argv=None) -> None:
     for root in a.datasets:
         c = count(root, arm, a.low, a.rise, a.frames)
         print(f"{root}: {c['snippets']} snippets, {c['start_low']} start below {a.low * 100:.0f} cm, "
-              f"{c['climb']} of them climb >= {a.rise * 100:.0f} cm within {a.frames} frames")
+              f"{c['climb']} of them climb >= {a.rise * 100:.0f} cm within {a.frames} frames, before the gripper moves")
 
 
 if __name__ == "__main__":

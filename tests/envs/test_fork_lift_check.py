@@ -22,6 +22,10 @@ def test_climbs_needs_a_low_start_and_a_rise_within_the_window():
     assert t.climbs(np.array([0.05, 0.05, 0.04, 0.02]), low=0.12, rise=0.03, frames=20) == (True, False)
     assert t.climbs(np.array([0.14, 0.20]), low=0.12, rise=0.03, frames=20) == (False, False)
     assert t.climbs(np.array([0.05, 0.05, 0.10]), low=0.12, rise=0.03, frames=2) == (True, False)  # rise too late
+    # a lift that follows a grasp (the opening changes first) is not a retreat
+    z, g = np.array([0.03, 0.03, 0.03, 0.08, 0.14]), np.array([0.0, 0.0, 0.4, 0.8, 0.8])
+    assert t.climbs(z, low=0.12, rise=0.03, frames=20, gripper=g) == (True, False)
+    assert t.climbs(z, low=0.12, rise=0.03, frames=20) == (True, True)
 
 
 def test_count_reads_a_lerobot_dataset_and_uses_forward_kinematics(tmp_path):
