@@ -136,7 +136,7 @@ class Primitives:
         p, q = self.cube_pose(color)
         closing = self.grasp_axis(color)
         goal = p + [0, 0, 0.002]
-        yield from self.approach(goal, closing, GRIPPER_OPEN, hover=HOVER, floor=0.03)
+        yield from self.approach(goal, closing, GRIPPER_OPEN, hover=HOVER - 0.002, floor=0.03)  # hover at p + HOVER
         yield from self.pl.move_to(self.pl.down_pose(goal, closing), GRIPPER_OPEN)
         yield from self.pl.gripper(GRIPPER_CLOSED, GRASP_STEPS, start=GRIPPER_OPEN)
         yield from self.lift(SAFE_Z, GRIPPER_CLOSED)
