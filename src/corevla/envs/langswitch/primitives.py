@@ -25,7 +25,7 @@ HOVER = 0.07  # approach height above a grasp or release point
 GRASP_STEPS = 10
 RELEASE_STEPS = 8
 FINGER_CLEARANCE = 0.035  # finger-to-other-cube-centre distance (xy) a grasp axis must keep
-NEAR_XY = 0.05  # a grasp or release point this close (xy) to a lowered TCP is approached directly
+NEAR_XY = 0.05  # a grasp or release point this close (xy) to a lowered TCP is approached in place
 ALIGNED_XY = 0.01  # ... and from this close, the TCP goes straight down to it
 
 
