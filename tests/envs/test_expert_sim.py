@@ -114,7 +114,7 @@ def test_grasp_and_release_from_close_by_correct_in_place_without_retreating(env
     placed = env.scene_state().objects[color].position
     assert np.linalg.norm(placed[:2] - target[:2]) < 0.015 and prims.holding() is None
 
-    # from transit height, and from farther than NEAR_XY, the approach goes through SAFE_Z
+    # from a lowered TCP farther than NEAR_XY the approach still goes through SAFE_Z
     assert run(env, prims.grasp(color)) is True
     far = target + [0.0, 0.08, 0.0]
     run(env, prims.pl.move_to(prims.pl.down_pose([*target[:2], 0.07], prims.pl.current_closing()), GRIPPER_CLOSED))
