@@ -2,6 +2,10 @@
 SHELL := /bin/bash
 PY := .venv/bin/python
 export OMP_NUM_THREADS ?= 1
+# pytest-xdist workers (one process per core, at most 4; whole files go to one worker so that a
+# module's simulator fixture is built once). TEST_WORKERS=0 runs the suite in one process.
+TEST_WORKERS ?= $(shell n=$$(nproc); echo $$(( n < 4 ? n : 4 )))
+PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 .PHONY: setup demo test test-slow bench lerobot-env clean
 
@@ -12,10 +16,10 @@ demo: setup
 	$(PY) -m corevla.cli demo --out out/demo
 
 test: setup lerobot-env
-	$(PY) -m pytest -q
+	$(PYTEST)
 
 test-slow: setup
-	$(PY) -m pytest -q -m slow
+	$(PYTEST) -m slow
 
 bench: setup
 	$(PY) benchmarks/bench_env.py

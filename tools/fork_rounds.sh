@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# The stack DAgger rounds of sessions 24-25 (issue 3), from a committed checkpoint on a machine
+# that holds nothing but the repository. Round R records fork snippets from the previous
+# round's rollouts (`corevla data --fork-every 3 --fork-length 32 --fork-sticky`, 40 stack
+# rollouts at new seeds), trains warm from the previous round on the clean demos and every
+# round's forks so far (DAgger aggregates), and traces 8 stack episodes stage by stage
+# (tools/diagnose_stack.py). Each round's weights are copied to checkpoints/minivla_rR_fork
+# so that they can be committed: the recorded data does not outlive the machine.
+#   bash tools/fork_rounds.sh CKPT FIRST LAST [WORK_DIR]   (default WORK_DIR /root/corevla-data)
+# e.g. `bash tools/fork_rounds.sh checkpoints/minivla_r10v_s20 14 16` rebuilds session 25's
+# r14-r16. Round R's fork seeds start at 990000 + 1000 (R - FIRST). Every stage resumes.
+# Measured (session 25, Zen 4 2-vCPU VM): forks 24-26 min, features 5-10 min, 1,500 steps
+# 28 min, diagnosis 3 min per round; on a slower VM (session 26, Zen 1) 5-8x that.
+# FORK_EPS (40), STEPS_FIRST (1500), STEPS (1200), WORKERS (2), DIAG_SEEDS (2000-2007),
+# DEMO_EPS (40: the clean demos per skill, seeds from 100000; stack's from 870000)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ $# -ge 3 ] || { echo "usage: bash tools/fork_rounds.sh CKPT FIRST LAST [WORK_DIR]  (CKPT: round FIRST-1's checkpoint)" >&2; exit 2; }
+CKPT=$1; FIRST=$2; LAST=$3; W=${4:-/root/corevla-data}
+[ -f "$CKPT/model.safetensors" ] || { echo "no checkpoint at $CKPT (want a directory with model.safetensors)" >&2; exit 2; }
+for n in "$FIRST" "$LAST"; do [[ "$n" =~ ^[1-9][0-9]*$ ]] || { echo "rounds must be numbers >= 1, got '$n'" >&2; exit 2; }; done
+[ "$LAST" -ge "$FIRST" ] || { echo "LAST ($LAST) is before FIRST ($FIRST)" >&2; exit 2; }
+FORK_EPS=${FORK_EPS:-40}; STEPS_FIRST=${STEPS_FIRST:-1500}; STEPS=${STEPS:-1200}; WORKERS=${WORKERS:-2}
+DIAG_SEEDS=${DIAG_SEEDS:-2000-2007}; DEMO_EPS=${DEMO_EPS:-40}
+CV=.venv/bin/corevla; PY=.venv/bin/python
+log() { echo "[fork_rounds $(date +%H:%M:%S)] $*"; }
+complete() { [ -f "$1/meta/info.json" ] && [ -f "$1/object_masks.npz" ]; }
+record() {  # record OUT ARGS...: a recording with live object masks, skipped once complete
+  local out=$1; shift
+  complete "$out" && return 0
+  $CV data langswitch "$@" --object-masks --workers "$WORKERS" --out "$out"
+}
+mkdir -p "$W/cache"
+demos="$W/demos${DEMO_EPS}x"; stack="$W/stack${DEMO_EPS}"
+log "clean demos: $demos, $stack"
+record "$demos" --skills pick,push,pull,place --episodes-per-skill "$DEMO_EPS" --seed-start 100000
+record "$stack" --skills stack --episodes-per-skill "$DEMO_EPS" --seed-start 870000
+prev=$CKPT; forks=()
+for ((r = FIRST; r <= LAST; r++)); do
+  f="$W/forks_r$r"; out="$W/minivla_r$r"
+  complete "$f" || log "round $r: fork snippets from $prev"
+  record "$f" --skills stack --episodes-per-skill "$FORK_EPS" --seed-start $((990000 + 1000 * (r - FIRST))) \
+    --takeover-policy "$prev" --takeover-queries 4-70 --fork-every 3 --fork-length 32 --fork-sticky
+  forks+=("$f")
+  steps=$([ "$r" -eq "$FIRST" ] && echo "$STEPS_FIRST" || echo "$STEPS")
+  mkdir -p "$out"; [ -e "$out/cache" ] || ln -s ../cache "$out/cache"
+  if [ ! -f "$out/done_$steps" ]; then
+    log "round $r: train $steps steps warm from $prev"
+    $CV train --data "$demos" "$stack" "${forks[@]}" --out "$out" --steps "$steps" --ckpt-every 300 \
+      --threads "$WORKERS" --warmup-steps 100 --object-masks auto --keypoint-slot0 named --init-from "$prev" \
+      --snippet-skip 4
+    touch "$out/done_$steps"
+  fi
+  keep="checkpoints/minivla_r${r}_fork"; mkdir -p "$keep"
+  cp "$out/model.safetensors" "$out/train_config.json" "$keep/"
+  [ -f "$W/diag_r$r.jsonl" ] || { log "round $r: stack stages at seeds $DIAG_SEEDS"
+    $PY tools/diagnose_stack.py --policy "$out" --seeds "$DIAG_SEEDS" --out "$W/diag_r$r.jsonl"; }
+  prev=$out
+done
+log "done: ${keep} (commit it); stages in $W/diag_r*.jsonl"
