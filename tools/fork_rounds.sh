@@ -24,22 +24,15 @@ FORK_EPS=${FORK_EPS:-40}; STEPS_FIRST=${STEPS_FIRST:-1500}; STEPS=${STEPS:-1200}
 DIAG_SEEDS=${DIAG_SEEDS:-2000-2007}; DEMO_EPS=${DEMO_EPS:-40}
 CV=.venv/bin/corevla; PY=.venv/bin/python
 log() { echo "[fork_rounds $(date +%H:%M:%S)] $*"; }
-complete() { [ -f "$1/meta/info.json" ] && [ -f "$1/object_masks.npz" ]; }
-record() {  # record OUT ARGS...: a recording with live object masks, skipped once complete
-  local out=$1; shift
-  complete "$out" && return 0
-  $CV data langswitch "$@" --object-masks --workers "$WORKERS" --out "$out"
-}
+source tools/round_lib.sh  # complete, record_demos (live object masks, skipped once complete)
 mkdir -p "$W/cache"
 demos="$W/demos${DEMO_EPS}x"; stack="$W/stack${DEMO_EPS}"
-log "clean demos: $demos, $stack"
-record "$demos" --skills pick,push,pull,place --episodes-per-skill "$DEMO_EPS" --seed-start 100000
-record "$stack" --skills stack --episodes-per-skill "$DEMO_EPS" --seed-start 870000
+record_demos "clean demos: $demos" "$demos" "$DEMO_EPS" 100000 --skills pick,push,pull,place
+record_demos "clean demos: $stack" "$stack" "$DEMO_EPS" 870000 --skills stack
 prev=$CKPT; forks=()
 for ((r = FIRST; r <= LAST; r++)); do
   f="$W/forks_r$r"; out="$W/minivla_r$r"
-  complete "$f" || log "round $r: fork snippets from $prev"
-  record "$f" --skills stack --episodes-per-skill "$FORK_EPS" --seed-start $((990000 + 1000 * (r - FIRST))) \
+  record_demos "round $r: fork snippets from $prev" "$f" "$FORK_EPS" $((990000 + 1000 * (r - FIRST))) --skills stack \
     --takeover-policy "$prev" --takeover-queries 4-70 --fork-every 3 --fork-length 32 --fork-sticky
   forks+=("$f")
   steps=$([ "$r" -eq "$FIRST" ] && echo "$STEPS_FIRST" || echo "$STEPS")
