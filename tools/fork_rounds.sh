@@ -8,11 +8,16 @@
 # so that they can be committed: the recorded data does not outlive the machine.
 #   bash tools/fork_rounds.sh CKPT FIRST LAST [WORK_DIR]   (default WORK_DIR /root/corevla-data)
 # e.g. `bash tools/fork_rounds.sh checkpoints/minivla_r10v_s20 14 16` rebuilds session 25's
-# r14-r16. Round R's fork seeds start at 990000 + 1000 (R - FIRST). Every stage resumes.
+# r14-r16. Round R's fork seeds start at 976000 + 1000 R (round 14: 990000), whatever FIRST
+# is, and a round trains on the forks of every complete WORK_DIR/forks_rQ, Q < R, so that
+# `... checkpoints/minivla_r14_fork 15 16` in the WORK_DIR that holds forks_r14 goes on with
+# the same chain (elsewhere round 15 trains on its own forks only). Every stage resumes.
 # Measured (session 25, Zen 4 2-vCPU VM): forks 24-26 min, features 5-10 min, 1,500 steps
 # 28 min, diagnosis 3 min per round; on a slower VM (session 26, Zen 1) 5-8x that.
 # FORK_EPS (40), STEPS_FIRST (1500), STEPS (1200), WORKERS (2), DIAG_SEEDS (2000-2007),
-# DEMO_EPS (40: the clean demos per skill, seeds from 100000; stack's from 870000)
+# DEMO_EPS (40: the clean demos per skill, seeds from 100000; stack's from 870000),
+# KEEP_DIR (checkpoints: where minivla_rR_fork is copied), CV and PY (the corevla CLI and
+# the Python that run each stage; the test swaps in a stub that only logs its arguments)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -ge 3 ] || { echo "usage: bash tools/fork_rounds.sh CKPT FIRST LAST [WORK_DIR]  (CKPT: round FIRST-1's checkpoint)" >&2; exit 2; }
@@ -22,7 +27,7 @@ for n in "$FIRST" "$LAST"; do [[ "$n" =~ ^[1-9][0-9]*$ ]] || { echo "rounds must
 [ "$LAST" -ge "$FIRST" ] || { echo "LAST ($LAST) is before FIRST ($FIRST)" >&2; exit 2; }
 FORK_EPS=${FORK_EPS:-40}; STEPS_FIRST=${STEPS_FIRST:-1500}; STEPS=${STEPS:-1200}; WORKERS=${WORKERS:-2}
 DIAG_SEEDS=${DIAG_SEEDS:-2000-2007}; DEMO_EPS=${DEMO_EPS:-40}
-CV=.venv/bin/corevla; PY=.venv/bin/python
+CV=${CV:-.venv/bin/corevla}; PY=${PY:-.venv/bin/python}; KEEP_DIR=${KEEP_DIR:-checkpoints}
 log() { echo "[fork_rounds $(date +%H:%M:%S)] $*"; }
 source tools/round_lib.sh  # complete, record_demos (live object masks, skipped once complete)
 mkdir -p "$W/cache"
@@ -30,9 +35,12 @@ demos="$W/demos${DEMO_EPS}x"; stack="$W/stack${DEMO_EPS}"
 record_demos "clean demos: $demos" "$demos" "$DEMO_EPS" 100000 --skills pick,push,pull,place
 record_demos "clean demos: $stack" "$stack" "$DEMO_EPS" 870000 --skills stack
 prev=$CKPT; forks=()
+for ((q = 1; q < FIRST; q++)); do  # earlier rounds' forks left in WORK_DIR (DAgger aggregates)
+  if complete "$W/forks_r$q"; then forks+=("$W/forks_r$q"); log "aggregating $W/forks_r$q"; fi
+done
 for ((r = FIRST; r <= LAST; r++)); do
   f="$W/forks_r$r"; out="$W/minivla_r$r"
-  record_demos "round $r: fork snippets from $prev" "$f" "$FORK_EPS" $((990000 + 1000 * (r - FIRST))) --skills stack \
+  record_demos "round $r: fork snippets from $prev" "$f" "$FORK_EPS" $((976000 + 1000 * r)) --skills stack \
     --takeover-policy "$prev" --takeover-queries 4-70 --fork-every 3 --fork-length 32 --fork-sticky
   forks+=("$f")
   steps=$([ "$r" -eq "$FIRST" ] && echo "$STEPS_FIRST" || echo "$STEPS")
@@ -44,7 +52,7 @@ for ((r = FIRST; r <= LAST; r++)); do
       --snippet-skip 4
     touch "$out/done_$steps"
   fi
-  keep="checkpoints/minivla_r${r}_fork"; mkdir -p "$keep"
+  keep="$KEEP_DIR/minivla_r${r}_fork"; mkdir -p "$keep"
   cp "$out/model.safetensors" "$out/train_config.json" "$keep/"
   [ -f "$W/diag_r$r.jsonl" ] || { log "round $r: stack stages at seeds $DIAG_SEEDS"
     $PY tools/diagnose_stack.py --policy "$out" --seeds "$DIAG_SEEDS" --out "$W/diag_r$r.jsonl"; }

@@ -29,3 +29,57 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, args, says):
     assert run.returncode == 2
     assert says in run.stderr
     assert not work.exists()
+
+
+STUB = """#!/usr/bin/env bash
+# Stands in for the corevla CLI and the Python of tools/fork_rounds.sh: logs its arguments
+# and writes the files a finished stage leaves, so that only the script's own logic runs.
+echo "$*" >> "$STUB_LOG"
+out=""; prev=""
+for a in "$@"; do [ "$prev" = "--out" ] && out=$a; prev=$a; done
+case "$1" in
+  data) mkdir -p "$out/meta"; touch "$out/meta/info.json" "$out/object_masks.npz" ;;
+  train) mkdir -p "$out"; touch "$out/model.safetensors" "$out/train_config.json" ;;
+  *) touch "$out" ;;
+esac
+"""
+
+
+def _arg(call: list[str], flag: str) -> str:
+    return call[call.index(flag) + 1]
+
+
+def test_rounds_chain_seeds_by_round_and_aggregate_earlier_forks(tmp_path):
+    """Round R's fork seeds are 976000 + 1000 R whatever FIRST is, and round R trains warm from
+    round R-1 on the demos plus every complete forks_rQ, Q <= R, left in the work dir."""
+    stub = tmp_path / "stub.sh"
+    stub.write_text(STUB)
+    stub.chmod(0o755)
+    work, keep, log = tmp_path / "w", tmp_path / "keep", tmp_path / "calls.log"
+    (work / "forks_r14" / "meta").mkdir(parents=True)  # a complete round-14 recording
+    (work / "forks_r14" / "meta" / "info.json").touch()
+    (work / "forks_r14" / "object_masks.npz").touch()
+    (work / "forks_r12").mkdir()  # an unfinished one: not aggregated
+    env = dict(os.environ, CV=str(stub), PY=str(stub), KEEP_DIR=str(keep), STUB_LOG=str(log))
+
+    def run():
+        done = subprocess.run(["bash", str(SCRIPT), str(CKPT), "15", "16", str(work)], env=env,
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        return [line.split() for line in log.read_text().splitlines()] if log.exists() else []
+
+    calls = run()
+    data = [c for c in calls if c[0] == "data"]
+    train = [c for c in calls if c[0] == "train"]
+    assert [_arg(c, "--seed-start") for c in data] == ["100000", "870000", "991000", "992000"]
+    assert [_arg(c, "--takeover-policy") for c in data[2:]] == [str(CKPT), str(work / "minivla_r15")]
+    assert [_arg(c, "--init-from") for c in train] == [str(CKPT), str(work / "minivla_r15")]
+    assert [_arg(c, "--steps") for c in train] == ["1500", "1200"]
+    sets = [c[c.index("--data") + 1:c.index("--out")] for c in train]
+    assert [Path(p).name for p in sets[0]] == ["demos40x", "stack40", "forks_r14", "forks_r15"]
+    assert [Path(p).name for p in sets[1]] == ["demos40x", "stack40", "forks_r14", "forks_r15", "forks_r16"]
+    for r in (15, 16):
+        assert (keep / f"minivla_r{r}_fork" / "model.safetensors").exists()
+        assert (work / f"diag_r{r}.jsonl").exists()
+    n = len(calls)
+    assert len(run()) == n  # a rerun finds every stage done and runs nothing again
