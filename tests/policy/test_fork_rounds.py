@@ -49,17 +49,20 @@ def _arg(call: list[str], flag: str) -> str:
     return call[call.index(flag) + 1]
 
 
-def test_rounds_chain_seeds_by_round_and_aggregate_earlier_forks(tmp_path):
+@pytest.mark.parametrize("with_r14", [True, False])
+def test_rounds_chain_seeds_by_round_and_aggregate_earlier_forks(tmp_path, with_r14):
     """Round R's fork seeds are 976000 + 1000 R whatever FIRST is, and round R trains warm from
-    round R-1 on the demos plus every complete forks_rQ, Q <= R, left in the work dir."""
+    round R-1 on the demos plus every complete forks_rQ, Q <= R, left in the work dir; only a
+    chain's first round (no earlier forks) trains STEPS_FIRST steps."""
     stub = tmp_path / "stub.sh"
     stub.write_text(STUB)
     stub.chmod(0o755)
     work, keep, log = tmp_path / "w", tmp_path / "keep", tmp_path / "calls.log"
-    (work / "forks_r14" / "meta").mkdir(parents=True)  # a complete round-14 recording
-    (work / "forks_r14" / "meta" / "info.json").touch()
-    (work / "forks_r14" / "object_masks.npz").touch()
-    (work / "forks_r12").mkdir()  # an unfinished one: not aggregated
+    if with_r14:  # a complete round-14 recording
+        (work / "forks_r14" / "meta").mkdir(parents=True)
+        (work / "forks_r14" / "meta" / "info.json").touch()
+        (work / "forks_r14" / "object_masks.npz").touch()
+    (work / "forks_r12").mkdir(parents=True)  # an unfinished one: not aggregated
     env = dict(os.environ, CV=str(stub), PY=str(stub), KEEP_DIR=str(keep), STUB_LOG=str(log))
 
     def run():
@@ -74,10 +77,11 @@ def test_rounds_chain_seeds_by_round_and_aggregate_earlier_forks(tmp_path):
     assert [_arg(c, "--seed-start") for c in data] == ["100000", "870000", "991000", "992000"]
     assert [_arg(c, "--takeover-policy") for c in data[2:]] == [str(CKPT), str(work / "minivla_r15")]
     assert [_arg(c, "--init-from") for c in train] == [str(CKPT), str(work / "minivla_r15")]
-    assert [_arg(c, "--steps") for c in train] == ["1500", "1200"]
-    sets = [c[c.index("--data") + 1:c.index("--out")] for c in train]
-    assert [Path(p).name for p in sets[0]] == ["demos40x", "stack40", "forks_r14", "forks_r15"]
-    assert [Path(p).name for p in sets[1]] == ["demos40x", "stack40", "forks_r14", "forks_r15", "forks_r16"]
+    assert [_arg(c, "--steps") for c in train] == (["1200", "1200"] if with_r14 else ["1500", "1200"])
+    sets = [[Path(p).name for p in c[c.index("--data") + 1:c.index("--out")]] for c in train]
+    earlier = ["forks_r14"] if with_r14 else []
+    assert sets[0] == ["demos40x", "stack40", *earlier, "forks_r15"]
+    assert sets[1] == ["demos40x", "stack40", *earlier, "forks_r15", "forks_r16"]
     for r in (15, 16):
         assert (keep / f"minivla_r{r}_fork" / "model.safetensors").exists()
         assert (work / f"diag_r{r}.jsonl").exists()
