@@ -14,8 +14,9 @@
 # the same chain (elsewhere round 15 trains on its own forks only). Every stage resumes.
 # Measured (session 25, Zen 4 2-vCPU VM): forks 24-26 min, features 5-10 min, 1,500 steps
 # 28 min, diagnosis 3 min per round; on a slower VM (session 26, Zen 1) 5-8x that.
-# FORK_EPS (40), STEPS_FIRST (1500: a chain's first round, no earlier forks), STEPS (1200), WORKERS (2), DIAG_SEEDS (2000-2007),
-# DEMO_EPS (40: the clean demos per skill, seeds from 100000; stack's from 870000),
+# FORK_EPS (40), STEPS_FIRST (1500: a chain's first round, no earlier forks), STEPS (1200),
+# WORKERS (2), DIAG_SEEDS (2000-2007), DEMO_EPS (40: the clean demos per skill, seeds from
+# 100000; stack's from 870000),
 # KEEP_DIR (checkpoints: where minivla_rR_fork is copied), CV and PY (the corevla CLI and
 # the Python that run each stage; the test swaps in a stub that only logs its arguments)
 set -euo pipefail
@@ -43,7 +44,7 @@ for ((r = FIRST; r <= LAST; r++)); do
   record_demos "round $r: fork snippets from $prev" "$f" "$FORK_EPS" $((976000 + 1000 * r)) --skills stack \
     --takeover-policy "$prev" --takeover-queries 4-70 --fork-every 3 --fork-length 32 --fork-sticky
   forks+=("$f")
-  steps=$([ "$r" -eq "$FIRST" ] && [ "${#forks[@]}" -eq 1 ] && echo "$STEPS_FIRST" || echo "$STEPS")  # a chain's first round
+  steps=$([ "${#forks[@]}" -eq 1 ] && echo "$STEPS_FIRST" || echo "$STEPS")  # a chain's first round: no earlier forks
   mkdir -p "$out"; [ -e "$out/cache" ] || ln -s ../cache "$out/cache"
   if [ ! -f "$out/done_$steps" ]; then
     log "round $r: train $steps steps warm from $prev"
