@@ -21,11 +21,14 @@ CKPT = ROOT / "checkpoints" / "minivla_r10v_s20"
     ((str(CKPT), "0", "2"), "rounds must be numbers >= 1, got '0'"),
     ((str(CKPT), "14", "x"), "rounds must be numbers >= 1, got 'x'"),
     ((str(CKPT), "15", "14"), "LAST (14) is before FIRST (15)"),
+    ((str(CKPT), "14", "15", "STACK_EPS=a"), "STACK_EPS must be a number >= 0, got 'a'"),
 ])
 def test_bad_arguments_are_refused_before_any_work(tmp_path, args, says):
     work = tmp_path / "w"
+    env = dict(os.environ, **dict(a.split("=", 1) for a in args if "=" in a))
+    args = [a for a in args if "=" not in a]
     run = subprocess.run(["bash", str(SCRIPT), *args, *([str(work)] if len(args) == 3 else [])],
-                         env=dict(os.environ), capture_output=True, text=True, timeout=60)
+                         env=env, capture_output=True, text=True, timeout=60)
     assert run.returncode == 2
     assert says in run.stderr
     assert not work.exists()
@@ -40,6 +43,7 @@ for a in "$@"; do [ "$prev" = "--out" ] && out=$a; prev=$a; done
 case "$1" in
   data) mkdir -p "$out/meta"; touch "$out/meta/info.json" "$out/object_masks.npz" ;;
   train) mkdir -p "$out"; touch "$out/model.safetensors" "$out/train_config.json" ;;
+  eval) mkdir -p "$out"; touch "$out/summary.md" ;;
   *) touch "$out" ;;
 esac
 """
@@ -53,7 +57,8 @@ def _arg(call: list[str], flag: str) -> str:
 def test_rounds_chain_seeds_by_round_and_aggregate_earlier_forks(tmp_path, with_r14):
     """Round R's fork seeds are 976000 + 1000 R whatever FIRST is, and round R trains warm from
     round R-1 on the demos plus every complete forks_rQ, Q <= R, left in the work dir; only a
-    chain's first round (no earlier forks) trains STEPS_FIRST steps."""
+    chain's first round (no earlier forks) trains STEPS_FIRST steps; every round scores 50
+    stack episodes."""
     stub = tmp_path / "stub.sh"
     stub.write_text(STUB)
     stub.chmod(0o755)
@@ -74,6 +79,7 @@ def test_rounds_chain_seeds_by_round_and_aggregate_earlier_forks(tmp_path, with_
     calls = run()
     data = [c for c in calls if c[0] == "data"]
     train = [c for c in calls if c[0] == "train"]
+    evals = [c for c in calls if c[0] == "eval"]
     assert [_arg(c, "--seed-start") for c in data] == ["100000", "870000", "991000", "992000"]
     assert [_arg(c, "--takeover-policy") for c in data[2:]] == [str(CKPT), str(work / "minivla_r15")]
     assert [_arg(c, "--init-from") for c in train] == [str(CKPT), str(work / "minivla_r15")]
@@ -82,6 +88,9 @@ def test_rounds_chain_seeds_by_round_and_aggregate_earlier_forks(tmp_path, with_
     earlier = ["forks_r14"] if with_r14 else []
     assert sets[0] == ["demos40x", "stack40", *earlier, "forks_r15"]
     assert sets[1] == ["demos40x", "stack40", *earlier, "forks_r15", "forks_r16"]
+    assert [(_arg(c, "--policy"), _arg(c, "--skills"), _arg(c, "--episodes"), _arg(c, "--out"))
+            for c in evals] == [(str(work / f"minivla_r{r}"), "stack", "50", str(work / f"eval_r{r}_stack50"))
+                                for r in (15, 16)]
     for r in (15, 16):
         assert (keep / f"minivla_r{r}_fork" / "model.safetensors").exists()
         assert (work / f"diag_r{r}.jsonl").exists()
