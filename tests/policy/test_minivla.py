@@ -398,6 +398,45 @@ def test_dropped_episodes_never_reach_a_batch(frames, tmp_path):
     assert res["step"] == 4
 
 
+def test_source_weights_set_each_sources_share_of_the_batches(frames, tmp_path):
+    """source_weights ("SOURCE=W", --source-weight DIR=W) draws a source's frames W times as
+    often: weighting the 42-frame second source by 5 against the 30-frame first gives it
+    210/240 of the mass, the seeded draws follow, and the run records the shares."""
+    from corevla.policy.minivla.train import _source_specs, batch_pool, batch_weights
+
+    keys = ("base", "wrist")
+    a, b = _split(frames, slice(0, 30)), _split(frames, slice(30, 72))
+    parts = [load_training_frames(a, keys), load_training_frames(b, keys)]
+    pool = batch_pool(parts, ())
+    w, share = batch_weights(parts, pool, ())
+    assert w is None and share == [round(30 / 72, 4), round(42 / 72, 4)]
+    w, share = batch_weights(parts, pool, ("1=5",))
+    assert share == [0.125, 0.875] and w.shape == (72,) and float(w[:30].sum()) == 30 and float(w[30:].sum()) == 210
+    draws = pool[torch.multinomial(w, 20_000, replacement=True, generator=torch.Generator().manual_seed(0)).numpy()]
+    assert abs((draws >= 30).mean() - 0.875) < 0.01
+    with pytest.raises(ValueError, match="names source 2"):
+        batch_weights(parts, pool, ("2=3",))
+    for bad in ("1", "1=0", "1=-2", "1=x", "one=2", "1=inf"):
+        with pytest.raises(ValueError, match="SOURCE=W with W > 0"):
+            fast_config(source_weights=(bad,))
+    with pytest.raises(ValueError, match="weights a source twice"):
+        fast_config(source_weights=("0=2", "0=3"))
+    data = [str(tmp_path / "a"), str(tmp_path / "b")]
+    assert _source_specs([f"{tmp_path}/b/=3"], data, "--source-weight", "W", "W/demos40x=2") == ("1=3",)
+    with pytest.raises(ValueError, match="expected DIR=W"):
+        _source_specs([f"{tmp_path}/b"], data, "--source-weight", "W", "W/demos40x=2")
+
+    cfg = fast_config(steps=4)
+    plain = train([a, b], tmp_path / "plain", config=cfg, progress=False)
+    heavy = train([a, b], tmp_path / "heavy", config=replace(cfg, source_weights=("1=5",)), progress=False)
+    assert [v for _, v in heavy["losses"]] != [v for _, v in plain["losses"]]
+    _, _, _, info, _ = load_weights(tmp_path / "heavy")
+    assert info["source_share"] == [0.125, 0.875]
+    assert json.loads((tmp_path / "heavy" / "train_config.json").read_text())["source_weights"] == ["1=5"]
+    with pytest.raises(ValueError, match="different settings"):
+        train([a, b], tmp_path / "heavy", config=replace(cfg, steps=8), progress=False)
+
+
 def test_train_command_on_a_lerobot_v3_dataset(frames, tmp_path):
     """`corevla train` entry point reading a dataset written by corevla.data (image storage)."""
     from corevla.data import DatasetWriter, langswitch_features

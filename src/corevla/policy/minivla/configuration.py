@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 from dataclasses import asdict, dataclass, field, fields
 
@@ -142,6 +143,19 @@ def parse_drop(spec: str) -> tuple[int, "re.Pattern[str]"]:
         raise ValueError(f"invalid TrainConfig: drop_episodes entry {spec!r}: bad regex ({e})") from e
 
 
+def parse_weight(spec: str) -> tuple[int, float]:
+    """``"SOURCE=W"`` (TrainConfig.source_weights) as (source index, weight > 0)."""
+    src, sep, w = str(spec).partition("=")
+    try:
+        weight = float(w)
+    except ValueError:
+        weight = float("nan")
+    if not sep or not src.strip().isdigit() or not (weight > 0 and math.isfinite(weight)):
+        raise ValueError(f"invalid TrainConfig: source_weights entry {spec!r} is not SOURCE=W with W > 0 "
+                         "(SOURCE = 0-based --data index, e.g. '0=2')")
+    return int(src), weight
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run (CPU). Same config + data + seed => same weights."""
@@ -171,6 +185,11 @@ class TrainConfig:
     # 0.007 rad over frames 0-3 against 0.05-0.07 over 4-11) and would teach a pause at
     # every query. A snippet keeps at least one frame.
     snippet_skip: int = 0
+    # batch weights of the data sources: "SOURCE=W" draws each kept frame of SOURCE (0-based,
+    # in --data order) W times as often as a frame of an unweighted source (W = 1), as if the
+    # source were repeated W times; e.g. "0=2" keeps the other skills' clean demos from being
+    # crowded out by many stack recordings. Empty: uniform over the kept frames.
+    source_weights: tuple[str, ...] = ()
     model: MiniVLAConfig = field(default_factory=MiniVLAConfig)
 
     def __post_init__(self):
@@ -186,10 +205,15 @@ class TrainConfig:
         object.__setattr__(self, "drop_episodes", tuple(str(s) for s in self.drop_episodes))
         for spec in self.drop_episodes:
             parse_drop(spec)
+        object.__setattr__(self, "source_weights", tuple(str(s) for s in self.source_weights))
+        seen = [parse_weight(spec)[0] for spec in self.source_weights]
+        if len(set(seen)) != len(seen):
+            raise ValueError(f"invalid TrainConfig: source_weights {list(self.source_weights)} weights a source twice")
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "model"}
         d["drop_episodes"] = list(self.drop_episodes)
+        d["source_weights"] = list(self.source_weights)
         d["model"] = self.model.to_dict()
         return d
 

@@ -27,7 +27,7 @@ import torch
 from tqdm import tqdm
 
 from corevla.data.schema import MASKS_FILE, join_mask_rows
-from corevla.policy.minivla.configuration import MiniVLAConfig, TrainConfig, parse_drop
+from corevla.policy.minivla.configuration import MiniVLAConfig, TrainConfig, parse_drop, parse_weight
 from corevla.policy.minivla.data import TrainingFrames, concat_frames, load_training_frames
 from corevla.policy.minivla.encoders import colour_channels
 from corevla.policy.minivla.modeling import MiniVLA, sample_flow_time
@@ -231,6 +231,25 @@ def batch_pool(parts: list[TrainingFrames], drop_episodes: tuple[str, ...], hori
     return np.flatnonzero(keep)
 
 
+def batch_weights(parts: list[TrainingFrames], pool: np.ndarray,
+                  source_weights: tuple[str, ...]) -> tuple[torch.Tensor | None, list[float]]:
+    """Draw weights of the ``pool`` rows under ``source_weights`` ("SOURCE=W", TrainConfig)
+    and each source's expected share of the batches. No weights: None (uniform draws, the
+    random stream of every earlier run)."""
+    offsets = np.cumsum([0] + [q.num_frames for q in parts])
+    src = np.searchsorted(offsets, pool, side="right") - 1  # the source of each pool row
+    w = np.ones(len(parts))
+    for spec in source_weights:
+        i, weight = parse_weight(spec)
+        if i >= len(parts):
+            raise ValueError(f"source_weights entry {spec!r} names source {i}, but there are {len(parts)} "
+                             f"--data sources (0-{len(parts) - 1})")
+        w[i] = weight
+    mass = w * np.bincount(src, minlength=len(parts))
+    share = [round(float(m / mass.sum()), 4) for m in mass]
+    return (torch.from_numpy(w[src]) if source_weights else None), share
+
+
 def _check_resume(state: dict, cfg: TrainConfig, fingerprint: str, out: Path) -> None:
     old = TrainConfig.from_dict(state["config"]).to_dict()
     new = cfg.to_dict()
@@ -308,6 +327,9 @@ def train(
 
     # ---- frozen features (cached) and training targets
     pool = batch_pool(parts, cfg.drop_episodes, mcfg.chunk_length, cfg.snippet_skip)
+    draw_w, share = batch_weights(parts, pool, cfg.source_weights)
+    if progress and len(parts) > 1:
+        print("batch share per source: " + ", ".join(f"{i}: {100 * x:.1f} %" for i, x in enumerate(share)))
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
     norm = Normalizer.fit(frames.state[pool], frames.action, chunk_idx[pool], mcfg.relative_dims)
     vis_feats = _joined([vision_feature_cache(q, mcfg, out / "cache", cfg.feature_batch, progress, f)
@@ -372,6 +394,7 @@ def train(
             "frames": frames.num_frames,
             "episodes": len(frames.episode_task),
             "frames_trained_on": int(len(pool)),
+            "source_share": share,
             "tasks": len(tasks),
             "data_fingerprint": fingerprint,
             "seed": cfg.seed,
@@ -400,7 +423,10 @@ def train(
     while step < end:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
-        idx = pool_t[torch.randint(len(pool_t), (cfg.batch_size,), generator=gen)]
+        if draw_w is None:
+            idx = pool_t[torch.randint(len(pool_t), (cfg.batch_size,), generator=gen)]
+        else:
+            idx = pool_t[torch.multinomial(draw_w, cfg.batch_size, replacement=True, generator=gen)]
         noise = torch.randn(cfg.batch_size, mcfg.chunk_length, mcfg.action_dim, generator=gen)
         tau = sample_flow_time(cfg.batch_size, mcfg.time_beta_alpha, gen)
         vis = torch.from_numpy(np.asarray(vis_feats[idx.numpy()], dtype=np.float32))
@@ -482,6 +508,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="leave out the episodes of --data source DIR whose instruction matches REGEX "
                     "(Python re.search), e.g. after the expert's rule for a skill changed: "
                     "'W/demos40=^(stack|build) ' (the frames stay in the feature caches)")
+    ap.add_argument("--source-weight", nargs="+", default=[], metavar="DIR=W",
+                    help="draw each frame of --data source DIR W times as often as a frame of an unweighted "
+                    "source (as if it were repeated W times), e.g. 'W/demos40x=2' so that many stack recordings "
+                    "do not crowd out the other skills; the shares are printed at the start")
     ap.add_argument("--snippet-skip", type=int, default=d.snippet_skip, metavar="N",
                     help="leave the first N frames of every fork snippet out of the batches (the expert's "
                     "re-planned trajectory starts from rest there; default 0)")
@@ -503,18 +533,23 @@ def _mask_files(values: list[str] | None, data: list[str]) -> list | None:
     return [None if v == "-" else v for v in values]
 
 
-def _drop_specs(values: list[str], data: list[str]) -> tuple[str, ...]:
-    """--drop DIR=REGEX values as TrainConfig.drop_episodes ("SOURCE=REGEX")."""
+def _source_specs(values: list[str], data: list[str], flag: str, what: str, example: str) -> tuple[str, ...]:
+    """``--flag DIR=WHAT`` values as TrainConfig's "SOURCE=WHAT" entries (SOURCE: the --data index)."""
     out = []
     for v in values:
-        d, sep, rx = v.partition("=")
-        if not sep or not rx:
-            raise ValueError(f"--drop {v!r}: expected DIR=REGEX, e.g. 'W/demos40=^(stack|build) '")
-        hits = [i for i, x in enumerate(data) if Path(x).resolve() == Path(d).resolve()]
+        d, sep, x = v.partition("=")
+        if not sep or not x:
+            raise ValueError(f"{flag} {v!r}: expected DIR={what}, e.g. '{example}'")
+        hits = [i for i, p in enumerate(data) if Path(p).resolve() == Path(d).resolve()]
         if not hits:
-            raise ValueError(f"--drop {v!r}: {d} is not one of the --data directories ({', '.join(data)})")
-        out += [f"{i}={rx}" for i in hits]
+            raise ValueError(f"{flag} {v!r}: {d} is not one of the --data directories ({', '.join(data)})")
+        out += [f"{i}={x}" for i in hits]
     return tuple(out)
+
+
+def _drop_specs(values: list[str], data: list[str]) -> tuple[str, ...]:
+    """--drop DIR=REGEX values as TrainConfig.drop_episodes ("SOURCE=REGEX")."""
+    return _source_specs(values, data, "--drop", "REGEX", "W/demos40=^(stack|build) ")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -530,7 +565,9 @@ def main(argv: list[str] | None = None) -> int:
         keypoint_slot0=args.keypoint_slot0, snippet_skip=args.snippet_skip,
     )
     try:
-        cfg = replace(cfg, drop_episodes=_drop_specs(args.drop, args.data))
+        cfg = replace(cfg, drop_episodes=_drop_specs(args.drop, args.data),
+                      source_weights=_source_specs(args.source_weight, args.data, "--source-weight", "W",
+                                                    "W/demos40x=2"))
         data = args.data[0] if len(args.data) == 1 else args.data
         masks = _mask_files(args.object_masks, args.data)
         res = train(data, args.out, config=cfg, stop_after=args.stop_after, resume=not args.no_resume,
