@@ -202,6 +202,12 @@ def keypoint_mask_loss(heatmaps: torch.Tensor, targets: dict, idx: torch.Tensor)
     return (ce * w).sum() / w.sum().clamp_min(1.0)
 
 
+def _check_source(i: int, n: int, field: str, spec: str) -> None:
+    """A TrainConfig "SOURCE=..." entry must name one of the ``n`` --data sources."""
+    if i >= n:
+        raise ValueError(f"{field} entry {spec!r} names source {i}, but there are {n} --data sources (0-{n - 1})")
+
+
 def batch_pool(parts: list[TrainingFrames], drop_episodes: tuple[str, ...], horizon: int | None = None,
                snippet_skip: int = 0) -> np.ndarray:
     """Rows of the joined sources that batches are drawn from: every frame, less the
@@ -220,9 +226,7 @@ def batch_pool(parts: list[TrainingFrames], drop_episodes: tuple[str, ...], hori
                 keep[o + last : o + b] = False
     for spec in drop_episodes:
         i, rx = parse_drop(spec)
-        if i >= len(parts):
-            raise ValueError(f"drop_episodes entry {spec!r} names source {i}, but there are {len(parts)} "
-                             f"--data sources (0-{len(parts) - 1})")
+        _check_source(i, len(parts), "drop_episodes", spec)
         for a, b, task in zip(parts[i].episode_from, parts[i].episode_to, parts[i].episode_task):
             if rx.search(task):
                 keep[offsets[i] + a : offsets[i] + b] = False
@@ -241,9 +245,7 @@ def batch_weights(parts: list[TrainingFrames], pool: np.ndarray,
     w = np.ones(len(parts))
     for spec in source_weights:
         i, weight = parse_weight(spec)
-        if i >= len(parts):
-            raise ValueError(f"source_weights entry {spec!r} names source {i}, but there are {len(parts)} "
-                             f"--data sources (0-{len(parts) - 1})")
+        _check_source(i, len(parts), "source_weights", spec)
         w[i] = weight
     mass = w * np.bincount(src, minlength=len(parts))
     share = [round(float(m / mass.sum()), 4) for m in mass]
