@@ -133,6 +133,7 @@ def cmd_data(a: argparse.Namespace) -> int:
         camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries[1],
         object_masks=a.object_masks, takeover_min_query=a.takeover_queries[0],
         fork_every=a.fork_every, fork_length=a.fork_length, fork_sticky=a.fork_sticky,
+        pyramid_face=a.pyramid_face,
     )
     print(f"clean episodes per skill: {counts}; dataset at {a.out}")
     if a.object_masks:
@@ -266,6 +267,10 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--fork-sticky", action="store_true",
                    help="every fork of a rollout sends a pyramid's second base to the face of the first chosen at "
                         "the reset scene, so that the forks agree (default: the face it looks at from where it is)")
+    r.add_argument("--pyramid-face", choices=["towards", "robot"], default="towards",
+                   help="where the expert puts a pyramid's second base: on the anchor's face towards the mover "
+                        "(default) or always on its face towards the robot (a spot that depends on the anchor's "
+                        "pose alone); recorded in every episode's metadata")
     r.set_defaults(fn=cmd_data)
 
     c = sub.add_parser("calibrate", help="fit a detection bank from successful rollouts of a policy")

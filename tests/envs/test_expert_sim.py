@@ -172,6 +172,36 @@ def test_pyramid_spot_is_on_the_base_face_towards_the_mover(env, planner):
     assert hits >= 9
 
 
+def test_robot_face_rule_puts_the_second_base_on_the_anchors_robot_side(env, planner):
+    """pyramid_face="robot": the spot is on the anchor's face whose normal is nearest world -x
+    (unique for yaws in +-45 degrees) in (nearly) every scene, whatever the mover's side; a
+    recorded episode ends with base b on a's robot side and the pyramid built."""
+    from corevla.envs.langswitch.demos import record_episode
+    from corevla.envs.langswitch.expert import ScriptedExpert, pyramid_face_hint
+    from corevla.envs.langswitch.pairs import draw_instructions
+
+    hint = pyramid_face_hint("robot")
+    assert pyramid_face_hint("towards") is None
+    with pytest.raises(ValueError, match="valid: towards, robot"):
+        pyramid_face_hint("left")
+    hits, away = 0, 0
+    for seed in range(10):
+        ins = draw_instructions(seed, "stack")[0]
+        env.reset(seed, ins)
+        a, b = ins.base
+        _, axis = ScriptedExpert(env, ins, planner, face_hint=hint)._beside(a, b, hint)
+        _, towards = ScriptedExpert(env, ins, planner)._beside(a, b)
+        hits += axis[0] <= -np.cos(np.pi / 4) + 1e-6
+        away += towards[0] > 0  # scenes where the default rule picks another side
+    assert hits >= 9 and away >= 2
+    frames, text, reason, _ = record_episode(env, planner, "stack", 2, pyramid_face="robot")
+    assert frames is not None, reason
+    objs = env.scene_state().objects
+    a, b = draw_instructions(2, "stack")[0].base
+    side = objs[b].position[:2] - objs[a].position[:2]
+    assert side[0] < -0.7 * np.linalg.norm(side)
+
+
 def test_pyramid_expert_continues_with_a_base_cube_in_hand(env, planner):
     """Taking over with base a in hand (bases apart), the expert puts a beside b: b stays
     where it is (from a clean start b moves beside a), and the pyramid is built."""

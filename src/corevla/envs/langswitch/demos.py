@@ -65,16 +65,17 @@ def takeover_query(seed: int, max_query: int, min_query: int = 1) -> int:
 
 def record_episode(
     env, planner, skill: str, seed: int, cap: int = CAP, policy=None, max_query: int = 0, masks: bool = False,
-    min_query: int = 1,
+    min_query: int = 1, pyramid_face: str = "towards",
 ) -> tuple[dict | None, str, str, FrameMasks | None]:
     """Roll the expert out with rendering at every control step.
 
     With ``policy``, the policy first runs for ``takeover_query(seed, max_query, min_query)`` queries
     (not recorded), then the expert takes over from that state. ``masks``: also the named
-    objects' per-frame masks (object_masks.py). Returns (frames or None when rejected,
+    objects' per-frame masks (object_masks.py). ``pyramid_face``: where the expert puts a
+    pyramid's second base (expert.PYRAMID_FACES). Returns (frames or None when rejected,
     instruction text, reason, masks or None).
     """
-    from corevla.envs.langswitch.expert import ScriptedExpert
+    from corevla.envs.langswitch.expert import ScriptedExpert, pyramid_face_hint
     from corevla.envs.langswitch.object_masks import FrameMasks
     from corevla.envs.langswitch.pairs import draw_instructions
 
@@ -88,7 +89,7 @@ def record_episode(
         for _ in range(takeover_query(seed, max_query, min_query) * ctrl.n_exec):
             if env.step(ctrl.act()):
                 return None, ins.text, "the policy succeeded before the takeover", None
-    expert = ScriptedExpert(env, ins, planner, attempts=1)
+    expert = ScriptedExpert(env, ins, planner, attempts=1, face_hint=pyramid_face_hint(pyramid_face))
     fm = FrameMasks(ins) if masks else None
     frames, succeeded = _expert_frames(env, expert, cap, fm)
     if expert.failures:
@@ -127,16 +128,17 @@ def _expert_frames(env, expert, steps: int, fm: FrameMasks | None) -> tuple[dict
 
 def record_fork_snippets(
     env, planner, skill: str, seed: int, policy, every: int, length: int, max_query: int, masks: bool = False,
-    min_query: int = 1, sticky: bool = False,
+    min_query: int = 1, sticky: bool = False, pyramid_face: str = "towards",
 ) -> tuple[list[tuple[int, dict, FrameMasks | None]], str, str]:
     """The policy runs up to ``max_query`` queries (or to success) from the seed's scene;
     before queries ``min_query - 1``, ``min_query - 1 + every``, ... a ``length``-step expert
     snippet is recorded from a snapshot and undone (module docstring). ``sticky``: every
     fork's expert sends a pyramid's second base to the face chosen at the reset scene
-    (``ScriptedExpert.base_face``), so that the forks of one rollout agree. Returns ([(query,
-    frames, masks or None)], instruction text, reason when there are none)."""
+    (``ScriptedExpert.base_face``), so that the forks of one rollout agree; a ``pyramid_face``
+    other than "towards" fixes that face for every fork anyway. Returns ([(query, frames, masks
+    or None)], instruction text, reason when there are none)."""
     from corevla.bench.controllers import PolicyController
-    from corevla.envs.langswitch.expert import ScriptedExpert
+    from corevla.envs.langswitch.expert import ScriptedExpert, pyramid_face_hint
     from corevla.envs.langswitch.object_masks import FrameMasks
     from corevla.envs.langswitch.pairs import draw_instructions
 
@@ -144,7 +146,9 @@ def record_fork_snippets(
         raise ValueError(f"fork_every and fork_length must be >= 1, got {every} and {length}")
     ins = draw_instructions(seed, skill)[0]
     env.reset(seed, ins)
-    hint = ScriptedExpert(env, ins, planner).base_face() if sticky and skill == "stack" else None
+    hint = pyramid_face_hint(pyramid_face)
+    if hint is None and sticky and skill == "stack":
+        hint = ScriptedExpert(env, ins, planner).base_face()
     ctrl = PolicyController(policy)
     ctrl.start(env, ins, seed)
     snippets, failures = [], []
@@ -191,7 +195,8 @@ def recording_lock(staging: Path) -> Iterator[None]:
 
 
 def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None, max_query: int = 0,
-                 masks: bool = False, min_query: int = 1, fork: tuple[int, int, bool] | None = None) -> None:
+                 masks: bool = False, min_query: int = 1, fork: tuple[int, int, bool] | None = None,
+                 pyramid_face: str = "towards") -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -215,6 +220,7 @@ def _init_worker(root: str, camera_size: int, takeover_policy: str | None = None
         root=Path(root),
         masks=masks,
         fork=fork,
+        pyramid_face=pyramid_face,
     )
 
 
@@ -226,14 +232,14 @@ def _work(job: tuple[str, int]) -> tuple[str, int, bool, str, int]:
         return _work_forks(skill, seed)
     frames, text, reason, fm = record_episode(_W["env"], _W["planner"], skill, seed, policy=pol,
                                               max_query=_W["max_query"], masks=_W["masks"],
-                                              min_query=_W["min_query"])
+                                              min_query=_W["min_query"], pyramid_face=_W["pyramid_face"])
     if frames is None:
         return skill, seed, False, reason, 0
     if fm is not None:  # before the episode: an episode is never without its masks
         from corevla.envs.langswitch.object_masks import part_path
 
         fm.save(part_path(_W["root"], skill, seed))
-    extra = dict(skill=skill, seed=seed)
+    extra = dict(skill=skill, seed=seed, pyramid_face=_W["pyramid_face"])
     if pol is not None:
         extra.update(takeover_policy=pol.metadata.name, takeover_query=takeover_query(seed, _W["max_query"], _W["min_query"]))
     _W["writer"].add_episode(frames, text, episode_id=episode_id(skill, seed), extra=extra)
@@ -249,7 +255,7 @@ def _work_forks(skill: str, seed: int) -> tuple[str, int, bool, str, int]:
     every, length, sticky = _W["fork"]
     snippets, text, reason = record_fork_snippets(
         _W["env"], _W["planner"], skill, seed, _W["policy"], every, length, _W["max_query"],
-        masks=_W["masks"], min_query=_W["min_query"], sticky=sticky)
+        masks=_W["masks"], min_query=_W["min_query"], sticky=sticky, pyramid_face=_W["pyramid_face"])
     from corevla.envs.langswitch.object_masks import part_path
 
     n = 0
@@ -257,7 +263,7 @@ def _work_forks(skill: str, seed: int) -> tuple[str, int, bool, str, int]:
         if fm is not None:
             fm.save(part_path(_W["root"], skill, seed, fork=q))
         extra = dict(skill=skill, seed=seed, takeover_policy=_W["policy"].metadata.name, fork_query=q,
-                     fork_length=length, fork_sticky=sticky)
+                     fork_length=length, fork_sticky=sticky, pyramid_face=_W["pyramid_face"])
         _W["writer"].add_episode(frames, text, episode_id=fork_episode_id(skill, seed, q), extra=extra)
         n += len(frames["action"])
     return skill, seed, bool(snippets), reason, n
@@ -278,6 +284,7 @@ def record_dataset(
     fork_every: int = 0,
     fork_length: int = 32,
     fork_sticky: bool = False,
+    pyramid_face: str = "towards",
 ) -> dict:
     """Record (or resume recording) demonstrations into ``out``; returns counts per skill.
 
@@ -290,7 +297,8 @@ def record_dataset(
     fork_every: with ``takeover_policy``, record fork snippets of ``fork_length`` steps
     before every ``fork_every``-th query instead (module docstring); an episode counted is
     one policy rollout with at least one snippet; ``fork_sticky``: see
-    :func:`record_fork_snippets`."""
+    :func:`record_fork_snippets`. pyramid_face: where the expert puts a pyramid's second base
+    (expert.PYRAMID_FACES; recorded in every episode's metadata)."""
     if fork_every and takeover_policy is None:
         raise ValueError("fork snippets label a policy's states: give takeover_policy too")
     if fork_every < 0 or fork_length < 1:
@@ -299,6 +307,9 @@ def record_dataset(
         raise ValueError(f"fork snippets need takeover_max_query < {FORK_STRIDE} (episode ids), got {takeover_max_query}")
     if takeover_policy is not None:
         takeover_query(0, takeover_max_query, takeover_min_query)  # a bad range fails here, before any worker
+    from corevla.envs.langswitch.expert import pyramid_face_hint
+
+    pyramid_face_hint(pyramid_face)  # an unknown rule fails here too
     from corevla.data import DatasetWriter, langswitch_features
     from corevla.data import consolidate as consolidate_dataset
 
@@ -347,7 +358,7 @@ def record_dataset(
         jobs = plan_round()
         ctx = mp.get_context("spawn")
         init = (str(out), camera_size, takeover_policy, takeover_max_query, object_masks, takeover_min_query,
-                (fork_every, fork_length, fork_sticky) if fork_every else None)
+                (fork_every, fork_length, fork_sticky) if fork_every else None, pyramid_face)
         pool = ctx.Pool(workers, initializer=guarded_worker_init, initargs=(_init_worker, *init)) if workers > 1 else None
         if pool is None:
             _init_worker(*init)

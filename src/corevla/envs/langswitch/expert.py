@@ -20,6 +20,18 @@ from corevla.envs.langswitch.primitives import Primitives, _yaw_of
 from corevla.envs.langswitch.skills import push_pull_goal_x
 
 BASE_GAP = 0.008  # gap between the two base cubes of a pyramid
+# Where a pyramid's second base goes (``pyramid_face_hint``): "towards", the anchor's face the
+# mover looks at from where it is now (the default); "robot", always the anchor's face towards
+# the robot (world -x). With cube yaws in +-45 degrees that face is unique, so the spot is a
+# continuous function of the anchor's pose alone, whatever path the mover takes.
+PYRAMID_FACES = ("towards", "robot")
+
+
+def pyramid_face_hint(rule: str) -> np.ndarray | None:
+    """The ``face_hint`` of a :data:`PYRAMID_FACES` rule (None: the face towards the mover)."""
+    if rule not in PYRAMID_FACES:
+        raise ValueError(f"unknown pyramid face rule {rule!r}; valid: {', '.join(PYRAMID_FACES)}")
+    return None if rule == "towards" else np.array([-1.0, 0.0])
 
 
 class ScriptedExpert:
