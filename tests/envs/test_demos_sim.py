@@ -153,7 +153,7 @@ def test_fork_snippets_label_the_policys_states_and_leave_its_rollout_alone(tmp_
     from corevla.data import load_dataset
     from corevla.data.schema import SOURCES_PATH
     from corevla.envs.langswitch.demos import FORK_STRIDE, episode_id, record_dataset
-    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.env import GRIPPER_OPEN, LangSwitchEnv
     from corevla.envs.langswitch.object_masks import write_object_masks
     from corevla.envs.langswitch.pairs import draw_instructions
     from corevla.policy.minivla import MiniVLAPolicy
@@ -188,9 +188,12 @@ def test_fork_snippets_label_the_policys_states_and_leave_its_rollout_alone(tmp_
         for _ in range(2 * ctrl.n_exec):
             env.step(ctrl.act())
         at_q2 = env.proprio()
-        # snapshot / restore: exact back, and the same actions land (nearly) where they did
+        # snapshot / restore: exact back, and the same actions land (nearly) where they did.
+        # Gentle targets near the arm's pose: the untrained policy's own (jumps of 2-3 rad) can
+        # strike the table, and contact amplifies the solver's ~3e-5 warm-start difference
+        # after a restore into centimetres (seen on an Intel Xeon, not on AMD EPYC).
         snap = env.snapshot()
-        acts = [ctrl.act() for _ in range(8)]
+        acts = [np.concatenate([at_q2[:6] + 0.01 * (k + 1), [GRIPPER_OPEN]]).astype(np.float32) for k in range(8)]
         for a in acts:
             env.step(a)
         end, cubes = env.proprio(), env.view().cube_pos.copy()
