@@ -330,7 +330,7 @@ def train(
     # ---- frozen features (cached) and training targets
     pool = batch_pool(parts, cfg.drop_episodes, mcfg.chunk_length, cfg.snippet_skip)
     draw_w, share = batch_weights(parts, pool, cfg.source_weights)
-    if progress and len(parts) > 1:
+    if len(parts) > 1:  # a fact of the run, printed with or without the bars
         print("batch share per source: " + ", ".join(f"{i}: {100 * x:.1f} %" for i, x in enumerate(share)))
     chunk_idx = frames.chunk_index(mcfg.chunk_length)
     norm = Normalizer.fit(frames.state[pool], frames.action, chunk_idx[pool], mcfg.relative_dims)
@@ -375,8 +375,7 @@ def train(
         own = model.state_dict()
         match = {k: v for k, v in init_sd.items() if k in own and own[k].shape == v.shape}
         model.load_state_dict(match, strict=False)
-        if progress:
-            print(f"initialised {len(match)}/{len(own)} tensors from {init_from}")
+        print(f"initialised {len(match)}/{len(own)} tensors from {init_from}")
     if resumed is not None:
         _, model_sd, _, _, _ = load_weights(weights_file)
         model.load_state_dict(model_sd, strict=True)
