@@ -525,7 +525,15 @@ def test_deployment_knobs_change_how_a_checkpoint_runs_and_its_name(trained, pol
     b = p.infer(o, "pick up the red cube", noise=3).actions
     assert not np.allclose(a, b)  # more Euler steps integrate the same noise differently
     assert load_policy(trained[0], euler_steps=cfg.euler_steps).metadata.name == policy.metadata.name
-    with pytest.raises(ValueError, match="valid: \\['executed_steps', 'euler_steps'\\]"):
+    cold = load_policy(trained[0], seed=0, noise_scale=0)  # temperature 0: every sample the same chunk
+    assert cold.metadata.name == f"{policy.metadata.name}+noise_scale=0.0"
+    out = cold.infer(o, "pick up the red cube", samples=3, noise=3).actions
+    assert np.allclose(out[0], out[1:], atol=1e-5) and not np.allclose(out[0], a)
+    warm = load_policy(trained[0], seed=0, noise_scale=1.0)  # the checkpoint's own setting
+    assert warm.metadata.name == policy.metadata.name and np.allclose(warm.infer(o, "pick up the red cube", noise=3).actions, a)
+    with pytest.raises(ValueError, match="noise_scale"):
+        load_policy(trained[0], noise_scale=-1)
+    with pytest.raises(ValueError, match="valid: \\['executed_steps', 'euler_steps', 'noise_scale'\\]"):
         load_policy(trained[0], chunk_length=8)
     with pytest.raises(ValueError, match="executed_steps"):
         load_policy(trained[0], executed_steps=cfg.chunk_length + 1)

@@ -71,6 +71,9 @@ class MiniVLAConfig:
     head_dim: int = 32
     mlp_ratio: int = 2
     euler_steps: int = 5  # Euler integration steps from tau=1 (noise) to tau=0 (actions)
+    # Inference-time flow-noise temperature: x(tau=1) = noise_scale * eps, eps ~ N(0, I).
+    # 1 samples the trained distribution; < 1 draws chunks nearer its high-density path.
+    noise_scale: float = 1.0
     # Flow-matching time distribution (pi0): tau = 0.999 * Beta(a, 1) + 0.001
     time_beta_alpha: float = 1.5
     # Suffix latent h_t: mean over the chunk of the expert's last hidden state (the input
@@ -93,6 +96,8 @@ class MiniVLAConfig:
             bad("prefix_layers, expert_layers, heads and head_dim must be >= 1")
         if self.euler_steps < 1:
             bad("euler_steps must be >= 1")
+        if not 0.0 <= self.noise_scale <= 10.0:
+            bad(f"noise_scale must be in [0, 10], got {self.noise_scale}")
         if self.latent_pool not in ("all", "last"):
             bad(f"latent_pool must be 'all' or 'last', got {self.latent_pool!r}")
         if (self.keypoint_heads or self.keypoint_static) and not self.colour_cells:

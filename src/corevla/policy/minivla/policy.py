@@ -3,7 +3,7 @@
 One query: the frozen encoders and the prefix run once; the K stochastic samples are one
 batch through the action expert, sharing the prefix KV cache (CoRe Sec. "Online Suffix
 OOD Detection" draws K samples per query). Sample k's flow noise is the k-th [H, A]
-standard-normal draw of the noise stream, so sample 0 of a K=8 query equals the single
+standard-normal draw of the noise stream (times ``noise_scale``, 1 unless set), so sample 0 of a K=8 query equals the single
 sample of a K=1 query with the same seed (up to float rounding of the batched matmuls).
 """
 
@@ -119,6 +119,8 @@ class MiniVLAPolicy:
         with torch.inference_mode():
             prefix, bias = self.embed_prefix(obs, prompt, state=s)
             eps = torch.stack([torch.randn(cfg.chunk_length, cfg.action_dim, generator=gen) for _ in range(k)])
+            if cfg.noise_scale != 1.0:
+                eps = eps * cfg.noise_scale  # the stream advances as at scale 1
             x, latent = self.model.sample(prefix, bias, eps[None])
             actions = self.normalizer.target_to_chunk(x[0], s)
         return PolicyOutput(actions=actions.numpy().astype(np.float32), latent=latent[0].numpy().astype(np.float32))

@@ -109,15 +109,16 @@ def load_train_state(path: Path) -> dict:
 
 
 # Settings that only change how the trained network is run, not its weights.
-DEPLOYMENT_KNOBS = ("executed_steps", "euler_steps")
+DEPLOYMENT_KNOBS = ("executed_steps", "euler_steps", "noise_scale")
 
 
-def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0, **knobs: int):
+def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0, **knobs: float):
     """Build a :class:`MiniVLAPolicy` from a checkpoint (default: the bundled weights).
 
     ``knobs`` override deployment settings of the checkpoint's config (``DEPLOYMENT_KNOBS``:
-    N executed per query, Euler steps of the flow); the policy's name records them, so
-    results of a run with overrides are not mixed up with the checkpoint's own.
+    N executed per query, Euler steps of the flow, the flow-noise temperature); the policy's
+    name records them, so results of a run with overrides are not mixed up with the
+    checkpoint's own (and a detection bank, tied to the name, is calibrated per setting).
     Needs no network: the frozen encoders load from their installed packages."""
     import dataclasses
 
@@ -137,7 +138,9 @@ def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0, **knobs: i
             )
         ckpt = BUNDLED_WEIGHTS
     cfg, model_sd, norm, info, sha = load_weights(ckpt)
-    knobs = {k: int(v) for k, v in knobs.items() if v is not None and int(v) != getattr(cfg, k)}
+    cast = {"noise_scale": float}
+    knobs = {k: cast.get(k, int)(v) for k, v in knobs.items() if v is not None}
+    knobs = {k: v for k, v in knobs.items() if v != getattr(cfg, k)}
     name = f"minivla@{sha[:12]}" + "".join(f"+{k}={v}" for k, v in sorted(knobs.items()))
     cfg = dataclasses.replace(cfg, **knobs)  # MiniVLAConfig validates the new values
     return MiniVLAPolicy.from_state(cfg, model_sd, norm, name=name, info=info, seed=seed)
