@@ -152,7 +152,8 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
 
     if a.bench != "langswitch":
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
-    path = calibrate(a.policy, Path(a.out), a.episodes_per_task, _csv(a.skills), workers=a.workers)
+    path = calibrate(a.policy, Path(a.out), a.episodes_per_task, _csv(a.skills), workers=a.workers,
+                     max_tries_per_task=a.max_tries_per_task)
     print(f"bank written to {path}")
     return 0
 
@@ -280,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--skills", default="pick,push,pull,place,stack")
     c.add_argument("--out", required=True)
     c.add_argument("--workers", type=int, default=1, help="rollout processes (the bank does not depend on it)")
+    c.add_argument("--max-tries-per-task", type=int, default=None, metavar="N",
+                   help="roll out at most N seeds per task (default: all of seeds 0-500); a task with fewer "
+                        "successes than --episodes-per-task is fitted on what it got, with a warning")
     c.set_defaults(fn=cmd_calibrate)
 
     sub.add_parser("train", help="train the bundled minivla policy (see `corevla train --help`)", add_help=False)

@@ -91,3 +91,16 @@ def test_calibrate_in_parallel_reports_too_few_successes(tmp_path):
         calibrate("minivla-untrained", tmp_path / "bank.npz", episodes_per_task=1, skills=["pull"],
                   seed_range=(0, 2), workers=2)
     assert not (tmp_path / "bank.npz").exists()
+
+
+def test_calibrate_caps_the_rollouts_of_a_task(tmp_path):
+    """--max-tries-per-task stops a task the policy never succeeds at after N seeds (the
+    default would roll out all of seeds 0-500), and a bad cap fails before any rollout."""
+    from corevla.bench.calibrate import calibrate
+
+    with pytest.raises(RuntimeError, match=r"\(2 tried\)"):
+        calibrate("minivla-untrained", tmp_path / "bank.npz", episodes_per_task=5, skills=["pull"],
+                  max_tries_per_task=2)
+    with pytest.raises(ValueError, match="max_tries_per_task"):
+        calibrate("minivla-untrained", tmp_path / "bank.npz", max_tries_per_task=0)
+    assert not (tmp_path / "bank.npz").exists()

@@ -53,9 +53,17 @@ def _rollout(job: tuple[str, int]):
 
 
 def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: list[str] | None = None,
-              config: CoReConfig | None = None, seed_range: tuple[int, int] = BANK_SEEDS, workers: int = 1):
+              config: CoReConfig | None = None, seed_range: tuple[int, int] = BANK_SEEDS, workers: int = 1,
+              max_tries_per_task: int | None = None):
     """Roll out, keep the first ``episodes_per_task`` successes per skill in seed order
-    (the same bank for any number of ``workers``), fit and save the bank."""
+    (the same bank for any number of ``workers``), fit and save the bank.
+
+    ``max_tries_per_task`` caps the rollouts of one skill (default: the whole seed range):
+    a skill the policy rarely succeeds at is then fitted on the successes among its first
+    N seeds (warned; ``fit_bank`` refuses a task with too few to split), instead of
+    rolling out for hours."""
+    if max_tries_per_task is not None and max_tries_per_task < 1:
+        raise ValueError(f"max_tries_per_task must be a positive number of rollouts, got {max_tries_per_task}")
     import multiprocessing as mp
 
     from corevla.detect import fit_bank
@@ -74,7 +82,8 @@ def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: 
     init = (_init_worker, policy_name, config.detection_samples)
     with ctx.Pool(workers, initializer=guarded_worker_init, initargs=init) as pool:
         for skill in skills:
-            seed_iter = iter(range(*seed_range))
+            lo, hi = seed_range
+            seed_iter = iter(range(lo, hi if max_tries_per_task is None else min(hi, lo + max_tries_per_task)))
             window: list = []  # in-flight rollouts of this skill, oldest seed first
             while len(episodes[skill]) < episodes_per_task:
                 while len(window) < 2 * workers:
@@ -83,7 +92,7 @@ def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: 
                         break
                     window.append(pool.apply_async(_rollout, ((skill, seed),)))
                 if not window:
-                    break  # seed range exhausted
+                    break  # seed range (or the cap on tries) exhausted
                 _, seed, ok, lat, act = window.pop(0).get()
                 tried += 1
                 if ok:
@@ -97,13 +106,15 @@ def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: 
     bar.close()
     short = {s: len(v) for s, v in episodes.items() if len(v) < episodes_per_task}
     if short:
-        tqdm.write(f"warning: fewer successful episodes than asked in seeds {seed_range}: {short}")
+        cap = "" if max_tries_per_task is None else f" (at most {max_tries_per_task} tried per task)"
+        tqdm.write(f"warning: fewer successful episodes than asked in seeds {seed_range}{cap}: {short}")
     if not actions:
-        raise RuntimeError(f"{policy_name} succeeded in no calibration rollout: a bank needs successful episodes")
+        raise RuntimeError(f"{policy_name} succeeded in no calibration rollout ({tried} tried): a bank needs "
+                           "successful episodes")
     action_std = np.concatenate(actions).std(axis=0)  # in-distribution action std (Eq. 3 sigma)
     bank = fit_bank(
         episodes, meta.name, meta.latent_dim, config.detection_samples, config,
         seeds_by_task=seeds, extra=dict(action_std=action_std.tolist(), bench="langswitch", seeds=list(seed_range),
-                                        tried=tried),
+                                        tried=tried, max_tries_per_task=max_tries_per_task),
     )
     return bank.save(out)
