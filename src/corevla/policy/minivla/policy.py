@@ -3,8 +3,9 @@
 One query: the frozen encoders and the prefix run once; the K stochastic samples are one
 batch through the action expert, sharing the prefix KV cache (CoRe Sec. "Online Suffix
 OOD Detection" draws K samples per query). Sample k's flow noise is the k-th [H, A]
-standard-normal draw of the noise stream (times ``noise_scale``, 1 unless set), so sample 0 of a K=8 query equals the single
-sample of a K=1 query with the same seed (up to float rounding of the batched matmuls).
+standard-normal draw of the noise stream (times ``noise_scale``, 1 unless set), so sample
+0 of a K=8 query equals the single sample of a K=1 query with the same seed (up to float
+rounding of the batched matmuls).
 """
 
 from __future__ import annotations
