@@ -530,7 +530,8 @@ def test_deployment_knobs_change_how_a_checkpoint_runs_and_its_name(trained, pol
     out = cold.infer(o, "pick up the red cube", samples=3, noise=3).actions
     assert np.allclose(out[0], out[1:], atol=1e-5) and not np.allclose(out[0], a)
     warm = load_policy(trained[0], seed=0, noise_scale=1.0)  # the checkpoint's own setting
-    assert warm.metadata.name == policy.metadata.name and np.allclose(warm.infer(o, "pick up the red cube", noise=3).actions, a)
+    assert warm.metadata.name == policy.metadata.name
+    assert np.allclose(warm.infer(o, "pick up the red cube", noise=3).actions, a)
     with pytest.raises(ValueError, match="noise_scale"):
         load_policy(trained[0], noise_scale=-1)
     with pytest.raises(ValueError, match="valid: \\['executed_steps', 'euler_steps', 'noise_scale'\\]"):
