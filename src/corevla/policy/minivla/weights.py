@@ -138,8 +138,7 @@ def load_policy(ckpt: str | os.PathLike | None = None, seed: int = 0, **knobs: f
             )
         ckpt = BUNDLED_WEIGHTS
     cfg, model_sd, norm, info, sha = load_weights(ckpt)
-    cast = {"noise_scale": float}
-    knobs = {k: cast.get(k, int)(v) for k, v in knobs.items() if v is not None}
+    knobs = {k: type(getattr(cfg, k))(v) for k, v in knobs.items() if v is not None}  # as the config types it
     knobs = {k: v for k, v in knobs.items() if v != getattr(cfg, k)}
     name = f"minivla@{sha[:12]}" + "".join(f"+{k}={v}" for k, v in sorted(knobs.items()))
     cfg = dataclasses.replace(cfg, **knobs)  # MiniVLAConfig validates the new values
