@@ -99,3 +99,31 @@ def test_bad_action_is_rejected_with_a_clear_error(env):
         env.step(np.zeros(6))
     with pytest.raises(ValueError, match="7 finite numbers"):
         env.step(np.full(7, np.nan))
+
+
+def test_a_seed_plays_the_same_after_another_episode(env):
+    """The scripted expert's drive at seed 11 ends in the same state whether the env played
+    seed 5 first or is fresh (a pose-only reset kept the solver's state: 0.43 apart)."""
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.expert import ScriptedExpert
+    from corevla.envs.langswitch.pairs import load_min_completion, make_spec
+    from corevla.envs.langswitch.planner import Planner
+
+    m_a = load_min_completion("expert")
+
+    def drive(e, seed, task, timing):
+        spec = make_spec(seed, task, timing, m_a)
+        e.reset(seed, spec.old)
+        ex = ScriptedExpert(e, spec.old, Planner(e))
+        for _ in range(spec.switch_tick):
+            e.step(next(ex))
+        return np.r_[e.qpos(), np.concatenate([o.position for o in e.scene_state().objects.values()])]
+
+    drive(env, 5, "stack-pick", "shallow")
+    after = drive(env, 11, "place-place", "mid")
+    fresh_env = LangSwitchEnv(camera_size=64)
+    try:
+        fresh = drive(fresh_env, 11, "place-place", "mid")
+    finally:
+        fresh_env.close()
+    assert np.array_equal(after, fresh)

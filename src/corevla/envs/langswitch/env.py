@@ -56,9 +56,17 @@ class LangSwitchEnv:
 
     # ----------------------------------------------------------------- episode
     def reset(self, seed: int, instruction: Instruction | str | None = None) -> SceneView:
+        """Start episode ``seed``: the same seed gives the same episode whatever ran before.
+
+        The physics scene is rebuilt (ManiSkill ``reconfigure``, about 0.2 s): a reset that
+        only re-poses the actors kept the solver's state from the previous episode, and the
+        scripted expert's grasp at one seed then depended on which seed this process had
+        played before (docs/results.md, session 37).
+        """
         lay = L.sample_layout(seed)
         ins = parse(instruction) if isinstance(instruction, str) else instruction
-        self.gym.reset(seed=seed, options={"layout": lay, "instruction": ins})
+        self.gym.reset(seed=seed, options={"layout": lay, "instruction": ins, "reconfigure": True})
+        self._seg_ids = None  # a rebuilt scene may number its entities anew
         self.elapsed_steps = 0
         self.success_now = self._eval()
         self.ever_success = False
