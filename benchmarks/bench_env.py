@@ -1,8 +1,9 @@
 """LangSwitch simulator speed on this machine.
 
 Prints control steps/s physics-only and with a two-camera RGB-D + segmentation
-observation every 8 control steps (a policy query tick) at 128x128 and 224x224, plus
-the start-up cost of the first environment in a process and of a later one.
+observation every 8 control steps (a policy query tick) at 128x128 and 224x224, the
+start-up cost of the first environment in a process and of a later one, and the time
+of one episode reset (which rebuilds the physics scene) and first observation.
 Run: .venv/bin/python benchmarks/bench_env.py [--steps 400]
 """
 
@@ -43,10 +44,15 @@ def main() -> None:
             dt = time.perf_counter() - t
             rows.append((size, "physics only" if render_every is None else "2-cam RGB-D+seg every 8 steps", a.steps / dt))
         rows.append((size, "env start-up incl. first render" + (" (first env in process)" if n == 0 else " (later env)"), t_start))
+        t = time.perf_counter()
+        for seed in range(1, 6):
+            env.reset(seed)
+            env.observe()
+        rows.append((size, "episode reset + first observation (mean of 5)", (time.perf_counter() - t) / 5))
         env.close()
     print(f"import corevla.envs.langswitch.env: {t_import:.2f} s")
     for size, what, val in rows:
-        unit = "s" if "start-up" in what else "steps/s"
+        unit = "s" if "start-up" in what or "reset" in what else "steps/s"
         print(f"{size:>4}px  {what:<50} {val:8.2f} {unit}")
 
 
