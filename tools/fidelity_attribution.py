@@ -1,7 +1,7 @@
 """Which part of a synthesized observation makes imagined rollouts diverge (issue 6 diagnosis).
 
 At anchors of the rollout-fidelity benchmark (``benchmarks/bench_rollout_fidelity.py``: the
-same seeds, pairs, timings and captures), the policy is rolled out once on ground-truth
+same seeds, pairs, timings and captures; anchors in contact skipped), the policy is rolled out once on ground-truth
 renders (``gt``, the benchmark's ``gt_a`` noise seed) and then, with the *same* noise seed,
 on observations that mix synthesized and ground-truth parts. The endpoint TCP divergence of
 each mix from ``gt`` says how much that part of the synthesis moves the policy:
@@ -81,7 +81,7 @@ def main(argv=None) -> None:
     import bench_synth_fidelity as sf
     from corevla.config import CoReConfig
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.imagine import imagine
+    from corevla.imagine import imagine, nearest_object
     from corevla.synth import SynthesisError
 
     torch.set_num_threads(1)
@@ -96,6 +96,11 @@ def main(argv=None) -> None:
             _, spec, a, _ = next(iter(sf.iter_anchors(env, seed, set(), capture_every=policy.metadata.executed_steps)))
             if isinstance(a, str):
                 print(f"seed {seed}: no valid anchor ({a})")
+                continue
+            near, dist = nearest_object(a.emb.tcp_of(a.q), dict(a.scene.objects), a.emb.half_extents(), a.held)
+            if dist < config.d_prox:  # skipped as the benchmark skips it: imagination would stop at once
+                a.synth.close()
+                print(f"seed {seed}: anchor in contact (TCP {dist * 100:.1f} cm from {near})")
                 continue
             t0 = time.perf_counter()
             emb, objects = a.emb, dict(a.scene.objects)
