@@ -15,8 +15,10 @@ prefix, the same contact threshold d_prox and rollout cap):
 Endpoint divergence of two rollouts: their per-control-step configurations are aligned up
 to the shorter length and the distance is taken between the FK TCP positions at the last
 aligned step. Reported: synth-vs-GT (``synth`` vs ``gt_a``), the GT-vs-GT floor
-(``gt_a`` vs ``gt_b``, different noise seeds) and their ratio, median and p90 over anchors.
-The issue's goal: median below 2 cm and within 1.5x of the floor.
+(``gt_a`` vs ``gt_b``, different noise seeds) over all anchors and over only the anchors
+whose synthesized rollout exists (a synthesis error drops an anchor from synth-vs-GT
+alone), and the ratios of the medians. The issue's goal: median below 2 cm and within
+1.5x of the floor on the same anchors.
 
 Anchors: the state at the switch tick of LangSwitch pair episodes driven by the scripted
 expert before the switch (pairs and timings cycle with the seed; expert M_A for the switch
@@ -169,8 +171,17 @@ def summarize(records: list[dict]) -> dict:
 
     keys = ("synth_vs_gt", "gt_vs_gt", "synth_vs_gt_b", "synth_vs_gt_same_noise")
     s = {k: stat(k) for k in keys}
+    # the floor over only the anchors whose synthesized rollout exists (a synthesis error
+    # drops an anchor from synth-vs-GT but not from GT-vs-GT)
+    paired = [r for r in valid if "synth_vs_gt" in r["divergence_m"] and "gt_vs_gt" in r["divergence_m"]]
+    v = np.array([r["divergence_m"]["gt_vs_gt"] for r in paired], np.float64)
+    s["gt_vs_gt_synth_anchors"] = dict(n=int(len(v)), median_cm=float(np.median(v) * 100) if len(v) else None,
+                                       p90_cm=float(np.percentile(v, 90) * 100) if len(v) else None,
+                                       mean_cm=float(v.mean() * 100) if len(v) else None)
     med_s, med_f = s["synth_vs_gt"]["median_cm"], s["gt_vs_gt"]["median_cm"]
     ratio = None if med_s is None or not med_f else med_s / med_f
+    med_fp = s["gt_vs_gt_synth_anchors"]["median_cm"]
+    ratio_paired = None if med_s is None or not med_fp else med_s / med_fp
     stops = {}
     for r in valid:
         for name, ro in r["rollouts"].items():
@@ -179,8 +190,9 @@ def summarize(records: list[dict]) -> dict:
     steps = {name: float(np.median([r["rollouts"][name]["steps"] for r in valid if name in r["rollouts"]]))
              for name in stops}
     errors = sum(1 for r in valid if r["errors"])
-    goal = None if med_s is None or ratio is None else bool(med_s < 2.0 and ratio <= 1.5)
-    return dict(anchors=len(valid), divergence=s, median_ratio_synth_to_floor=ratio, stops=stops,
+    goal = None if med_s is None or ratio_paired is None else bool(med_s < 2.0 and ratio_paired <= 1.5)
+    return dict(anchors=len(valid), divergence=s, median_ratio_synth_to_floor=ratio,
+                median_ratio_synth_to_floor_same_anchors=ratio_paired, stops=stops,
                 median_steps=steps, anchors_with_synthesis_errors=errors, goal_met=goal)
 
 
@@ -188,7 +200,8 @@ def format_summary(s: dict, policy_name: str) -> str:
     lines = [f"policy {policy_name}: endpoint TCP divergence over {s['anchors']} anchors", ""]
     lines.append(f"{'pair':34s}{'n':>5s}{'median cm':>12s}{'p90 cm':>10s}")
     names = {"synth_vs_gt": "synth vs GT", "gt_vs_gt": "GT vs GT (floor)", "synth_vs_gt_b": "synth vs GT (2nd GT)",
-             "synth_vs_gt_same_noise": "synth vs GT, same noise seed"}
+             "synth_vs_gt_same_noise": "synth vs GT, same noise seed",
+             "gt_vs_gt_synth_anchors": "GT vs GT on synth's anchors"}
     for k, label in names.items():
         d = s["divergence"][k]
         if d["n"]:
@@ -196,8 +209,10 @@ def format_summary(s: dict, policy_name: str) -> str:
         else:
             lines.append(f"{label:34s}{0:5d}{'n/a':>12s}{'n/a':>10s}  (no anchor with both rollouts)")
     r = s["median_ratio_synth_to_floor"]
+    rp = s["median_ratio_synth_to_floor_same_anchors"]
     lines.append(f"median ratio synth/floor: {'n/a' if r is None else f'{r:.2f}'}  "
-                 f"(goal: median < 2 cm and ratio <= 1.5: {s['goal_met']})")
+                 f"(goal: median < 2 cm and ratio <= 1.5: {s['goal_met']}); "
+                 f"on the same anchors: {'n/a' if rp is None else f'{rp:.2f}'}")
     lines.append(f"stops: {s['stops']}; median control steps: {s['median_steps']}; "
                  f"anchors with a synthesis error: {s['anchors_with_synthesis_errors']}")
     return "\n".join(lines)
