@@ -162,8 +162,8 @@ def run_anchor(a: sf.SwitchAnchor, env, policy, config, paired: bool = True) -> 
 def summarize(records: list[dict]) -> dict:
     valid = [r for r in records if r["valid"]]
 
-    def stat(key):
-        v = np.array([r["divergence_m"][key] for r in valid if key in r["divergence_m"]], np.float64)
+    def stat(key, recs=valid):
+        v = np.array([r["divergence_m"][key] for r in recs if key in r["divergence_m"]], np.float64)
         if not len(v):
             return dict(n=0, median_cm=None, p90_cm=None, mean_cm=None)
         return dict(n=int(len(v)), median_cm=float(np.median(v) * 100), p90_cm=float(np.percentile(v, 90) * 100),
@@ -173,11 +173,7 @@ def summarize(records: list[dict]) -> dict:
     s = {k: stat(k) for k in keys}
     # the floor over only the anchors whose synthesized rollout exists (a synthesis error
     # drops an anchor from synth-vs-GT but not from GT-vs-GT)
-    paired = [r for r in valid if "synth_vs_gt" in r["divergence_m"] and "gt_vs_gt" in r["divergence_m"]]
-    v = np.array([r["divergence_m"]["gt_vs_gt"] for r in paired], np.float64)
-    s["gt_vs_gt_synth_anchors"] = dict(n=int(len(v)), median_cm=float(np.median(v) * 100) if len(v) else None,
-                                       p90_cm=float(np.percentile(v, 90) * 100) if len(v) else None,
-                                       mean_cm=float(v.mean() * 100) if len(v) else None)
+    s["gt_vs_gt_synth_anchors"] = stat("gt_vs_gt", [r for r in valid if "synth_vs_gt" in r["divergence_m"]])
     med_s, med_f = s["synth_vs_gt"]["median_cm"], s["gt_vs_gt"]["median_cm"]
     ratio = None if med_s is None or not med_f else med_s / med_f
     med_fp = s["gt_vs_gt_synth_anchors"]["median_cm"]
