@@ -62,6 +62,20 @@ NOISE_OFFSET = 1_000_000  # as the CoRe loop: policy noise keyed by 10^6 + the e
 ROLLOUTS = ("synth", "gt_a", "gt_b")
 
 
+def noise_seeds(seed: int) -> dict[str, int]:
+    """The flow-noise seed of each rollout at the anchor of episode ``seed``."""
+    base = (NOISE_OFFSET + int(seed)) * 4
+    return {"synth": base, "gt_a": base + 1, "gt_b": base + 2, "synth_paired": base + 1}
+
+
+def anchor_contact(a: sf.SwitchAnchor) -> tuple[str | None, float]:
+    """The object nearest the TCP at the anchor and its surface distance (m); an anchor
+    closer than d_prox is skipped, since imagination would stop at once."""
+    from corevla.imagine import nearest_object
+
+    return nearest_object(a.emb.tcp_of(a.q), dict(a.scene.objects), a.emb.half_extents(), a.held)
+
+
 def load_any_policy(name_or_ckpt: str, seed: int = 0):
     """A registered policy name, a minivla checkpoint (folder or .safetensors), or a registry spec."""
     from corevla.policy.registry import load_policy
@@ -126,8 +140,7 @@ def run_anchor(a: sf.SwitchAnchor, env, policy, config, paired: bool = True) -> 
 
     emb, prompt = a.emb, a.spec.new.text
     objects, half = dict(a.scene.objects), emb.half_extents()
-    base = (NOISE_OFFSET + a.spec.seed) * 4
-    noise = {"synth": base, "gt_a": base + 1, "gt_b": base + 2, "synth_paired": base + 1}
+    noise = noise_seeds(a.spec.seed)
     fns = {
         "synth": lambda q, objs, held: a.synth.observation(q, objs, held),  # as CoReController._synth_fn
         "gt": gt_observation_fn(env, emb.arm_model, a.q, objects),
@@ -224,7 +237,6 @@ def run(out: Path, policy_name: str, anchors: int, seed_start: int = 0, stop_aft
     cv2.setNumThreads(1)
     from corevla.config import CoReConfig
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.imagine import nearest_object
 
     if anchors < 1:
         raise ValueError(f"need at least one anchor, got --anchors {anchors}")
@@ -256,7 +268,7 @@ def run(out: Path, policy_name: str, anchors: int, seed_start: int = 0, stop_aft
                 sf._append(a_path, dict(seed=seed, pair=spec.task, timing=spec.timing, valid=False, reason=a,
                                         policy=meta.name))
                 continue
-            near, dist = nearest_object(a.emb.tcp_of(a.q), dict(a.scene.objects), a.emb.half_extents(), a.held)
+            near, dist = anchor_contact(a)
             if dist < config.d_prox:  # imagination would stop at once: nothing to compare
                 a.synth.close()
                 sf._append(a_path, dict(sf.anchor_info(a), valid=False, policy=meta.name,

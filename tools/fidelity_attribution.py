@@ -81,7 +81,7 @@ def main(argv=None) -> None:
     import bench_synth_fidelity as sf
     from corevla.config import CoReConfig
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.imagine import imagine, nearest_object
+    from corevla.imagine import imagine
     from corevla.synth import SynthesisError
 
     torch.set_num_threads(1)
@@ -97,7 +97,7 @@ def main(argv=None) -> None:
             if isinstance(a, str):
                 print(f"seed {seed}: no valid anchor ({a})")
                 continue
-            near, dist = nearest_object(a.emb.tcp_of(a.q), dict(a.scene.objects), a.emb.half_extents(), a.held)
+            near, dist = rf.anchor_contact(a)
             if dist < config.d_prox:  # skipped as the benchmark skips it: imagination would stop at once
                 a.synth.close()
                 print(f"seed {seed}: anchor in contact (TCP {dist * 100:.1f} cm from {near})")
@@ -106,7 +106,7 @@ def main(argv=None) -> None:
             emb, objects = a.emb, dict(a.scene.objects)
             gt_fn = rf.gt_observation_fn(env, emb.arm_model, a.q, objects)
             synth_fn = lambda q, o, held: a.synth.observation(q, o, held)  # noqa: E731
-            noise = (rf.NOISE_OFFSET + spec.seed) * 4 + 1  # the benchmark's gt_a seed
+            noise = rf.noise_seeds(spec.seed)["gt_a"]
 
             def roll(fn):
                 return imagine(policy, fn, emb.tcp_of, a.q, objects, spec.new.text, emb.half_extents(), config,
