@@ -188,6 +188,25 @@ def test_sample_k_of_a_batch_equals_the_kth_draw(policy, frames):
     np.testing.assert_allclose(eight.latent[:1], one.latent, atol=1e-5)
 
 
+def test_per_step_latents_pool_to_the_policy_latent(policy, frames):
+    """sample(per_step=True) returns one chunk-mean latent per Euler step; their mean is
+    the latent infer() reports (latent_pool="all") and the actions are the same."""
+    o = obs_of(frames, 5)
+    out = policy.infer(o, "push the red cube", samples=3, noise=4)
+    gen = torch.Generator().manual_seed(4)
+    cfg = policy.cfg
+    eps = torch.stack([torch.randn(cfg.chunk_length, cfg.action_dim, generator=gen) for _ in range(3)])
+    with torch.inference_mode():
+        prefix, bias = policy.embed_prefix(o, "push the red cube")
+        x, steps = policy.model.sample(prefix, bias, eps[None], per_step=True)
+        x0, pooled = policy.model.sample(prefix, bias, eps[None])
+    assert steps.shape == (1, 3, cfg.euler_steps, cfg.expert_width)
+    assert torch.equal(x, x0)
+    np.testing.assert_allclose(steps.mean(dim=2)[0].numpy(), out.latent, atol=1e-6)
+    np.testing.assert_allclose(pooled[0].numpy(), out.latent, atol=1e-6)
+    assert (steps[0, :, 0] - steps[0, :, -1]).abs().max() > 1e-4  # the steps do differ
+
+
 def test_expert_kv_buffer_equals_joint_attention_over_the_concatenation(policy):
     """The expert writes each pass's chunk keys/values into the tail of a buffer whose
     prefix part is filled once per query; reused over passes it must give exactly the

@@ -409,14 +409,16 @@ class MiniVLA(nn.Module):
 
     @torch.no_grad()
     def sample(
-        self, prefix: torch.Tensor, bias: torch.Tensor | None, noise: torch.Tensor
+        self, prefix: torch.Tensor, bias: torch.Tensor | None, noise: torch.Tensor, per_step: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Euler integration from noise [B,K,H,A] (tau=1) to normalised actions (tau=0).
 
         The prefix [B,P,Wp] is projected to keys/values once and shared by the K samples and
         all Euler steps. Returns the actions [B,K,H,A] and the suffix latent [B,K,D]: the
         expert's last hidden state (input of ``action_out_proj``), mean over the chunk,
-        averaged over the Euler steps (latent_pool="all") or taken at the last one ("last")."""
+        averaged over the Euler steps (latent_pool="all") or taken at the last one ("last").
+        With ``per_step`` the latent is [B,K,S,D] instead, one chunk mean per Euler step
+        (diagnostics: ``tools/latent_language_sensitivity.py``)."""
         steps = self.cfg.euler_steps
         dt = -1.0 / steps
         b, n, hl, ad = noise.shape
@@ -425,12 +427,17 @@ class MiniVLA(nn.Module):
         mask = suffix_mask(bias, n, hl)
         x = noise.reshape(b * n, hl, ad)
         latent = torch.zeros(b * n, self.cfg.expert_width)
+        every = []
         for i in range(steps):
             tau = torch.full((b * n,), 1.0 + i * dt)
             v, h = self.velocity(x, tau, kv, mask, cond)
             x = x + dt * v
             hm = h.mean(dim=1)
             latent = (latent + hm) if self.cfg.latent_pool == "all" else hm
+            if per_step:
+                every.append(hm)
+        if per_step:
+            return x.view(b, n, hl, ad), torch.stack(every, dim=1).view(b, n, steps, -1)
         if self.cfg.latent_pool == "all":
             latent = latent / steps
         return x.view(b, n, hl, ad), latent.view(b, n, -1)
