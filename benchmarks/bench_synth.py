@@ -6,9 +6,11 @@ LangSwitch frames rendered by SAPIEN), captures frames from several arm poses, s
 anchor, then times ``Synthesizer.synthesize`` over a sequence of imagined states (arm
 moving, one object displaced, one object held every other tick). Prints the median and
 90th percentile per resolution (CPU time of this process and wall time) and a per-stage
-breakdown.
+breakdown. The anchor includes the wrist frame, as in the CoRe loop. ``--anchor-layer``
+times the default synthesizer (``off``), one with the wrist view's optional anchor layer
+(``on``, ``corevla.synth.ego.AnchorLayer``), or both side by side (``both``, the default).
 
-    taskset -c 1 .venv/bin/python benchmarks/bench_synth.py [--ticks 40] [--res 128 224] [--scene toy|langswitch]
+    taskset -c 1 .venv/bin/python benchmarks/bench_synth.py [--ticks 40] [--res 128 224] [--scene toy|langswitch] [--anchor-layer on|off|both]
 """
 
 from __future__ import annotations
@@ -26,12 +28,13 @@ from corevla.synth.arm import MANISKILL_HAND_CAMERA, ArmModel, ArmRenderer  # no
 from corevla.synth.toyscene import ToyScene, look_at, pinhole  # noqa: E402
 
 
-def build(res: int, arm: ArmModel, seed: int = 0):
+def build(res: int, arm: ArmModel, seed: int = 0, layer: bool = True):
     scene = ToyScene(ArmRenderer(arm), {"cube": (0.05, 0.05, 0.05), "block": (0.08, 0.04, 0.04)}, seed=seed)
     poses = {"cube": scene.resting_pose("cube", 0.45, 0.1, 0.3), "block": scene.resting_pose("block", 0.4, -0.15, -0.2)}
     kx, cx = pinhole(res, res, np.deg2rad(60)), look_at([1.1, 0.5, 0.65], [0.35, 0.0, 0.05])
     kw = pinhole(res, res, np.pi / 2)
-    syn = Synthesizer(["cube", "block"], ["base"], {"hand": EgoCamera(MANISKILL_HAND_CAMERA, kw, res, res)}, arm=arm)
+    syn = Synthesizer(["cube", "block"], ["base"], {"hand": EgoCamera(MANISKILL_HAND_CAMERA, kw, res, res)}, arm=arm,
+                      ego_anchor_layer=layer)
     lab = scene.labels()
     rng = np.random.default_rng(seed)
     q0 = np.array([0, 0.22, -1.23, 0, 1.01, 0, 0.0])
@@ -42,11 +45,13 @@ def build(res: int, arm: ArmModel, seed: int = 0):
         }
         syn.capture(fr, {"base": lab, "hand": lab}, poses)
     syn.flush()
-    syn.set_anchor({"base": scene.render(q0, poses, kx, cx, res, res)}, {"base": lab}, q0, poses)
+    anchor = {"base": scene.render(q0, poses, kx, cx, res, res),
+              "hand": scene.render(q0, poses, kw, arm.camera_pose(q0, MANISKILL_HAND_CAMERA), res, res)}
+    syn.set_anchor(anchor, {"base": lab, "hand": lab}, q0, poses)
     return syn, scene, poses, q0
 
 
-def build_langswitch(res: int, arm_unused=None, seed: int = 0):
+def build_langswitch(res: int, arm_unused=None, seed: int = 0, layer: bool = True):
     """The same protocol on LangSwitch frames (SAPIEN renders), when the simulator is set up."""
 
     import torch
@@ -69,7 +74,8 @@ def build_langswitch(res: int, arm_unused=None, seed: int = 0):
         return env.render_frames()
 
     kw = pinhole(res, res, np.pi / 2)  # ManiSkill hand camera: fov pi/2, rendered at any size
-    syn = Synthesizer(colors, ["base"], {"wrist": EgoCamera(MANISKILL_HAND_CAMERA, kw, res, res)}, arm=arm)
+    syn = Synthesizer(colors, ["base"], {"wrist": EgoCamera(MANISKILL_HAND_CAMERA, kw, res, res)}, arm=arm,
+                      ego_anchor_layer=layer)
     rng = np.random.default_rng(seed)
     poses = {n: p.matrix() for n, p in st0.objects.items()}
     for _ in range(10):
@@ -82,10 +88,16 @@ def build_langswitch(res: int, arm_unused=None, seed: int = 0):
     anchor = frames()
     syn.capture(anchor, {"base": lab, "wrist": lab}, poses)
     syn.flush()
-    syn.set_anchor({"base": anchor["base"]}, {"base": lab}, st0.qpos, poses)
+    syn.set_anchor(anchor, {"base": lab, "wrist": lab}, st0.qpos, poses)
     env.close()
     del torch
     return syn, arm, poses, np.r_[st0.qpos[:6], 0.0], colors
+
+
+def _bg_depth(syn, ec, wc, res) -> np.ndarray:
+    """The background store's depth at the wrist pose (inf where empty), as synthesize_ego uses it."""
+    bg = syn.background.render(ec.intrinsic, wc, res, res)
+    return np.where(bg.mask, bg.depth, np.float32(np.inf))
 
 
 def main() -> None:
@@ -98,6 +110,8 @@ def main() -> None:
         default="toy",
         help="toy: analytic tabletop (no simulator); langswitch: SAPIEN frames of LangSwitch",
     )
+    ap.add_argument("--anchor-layer", choices=["on", "off", "both"], default="both",
+                    help="the wrist view's optional anchor layer: with it, without (the default synthesizer), or both")
     args = ap.parse_args()
     import cv2
     import torch
@@ -109,12 +123,13 @@ def main() -> None:
     )
     arm = ArmModel()
     targets = {128: 20.0, 224: 40.0}
-    for res in args.res:
+    layers = {"on": [True], "off": [False], "both": [False, True]}[args.anchor_layer]
+    for res, layer in [(r, lay) for r in args.res for lay in layers]:
         if args.scene == "toy":
-            syn, scene, poses, q0 = build(res, arm)
+            syn, scene, poses, q0 = build(res, arm, layer=layer)
             held_name, moved = "cube", "block"
         else:
-            syn, arm, poses, q0, colors = build_langswitch(res)
+            syn, arm, poses, q0, colors = build_langswitch(res, layer=layer)
             held_name, moved = colors[0], colors[1]
         tcp0 = arm.tcp_pose(q0)
         grasp = poses[held_name].copy()
@@ -146,7 +161,7 @@ def main() -> None:
             else f"target <= {tgt:.0f} ms (CPU median): {'met' if np.median(cpu) <= tgt else 'NOT met'}"
         )
         print(
-            f"res {res}x{res}  both views per imagined tick ({len(wall)} ticks): "
+            f"res {res}x{res} anchor layer {'on ' if layer else 'off'}  both views per imagined tick ({len(wall)} ticks): "
             f"CPU median {np.median(cpu):.1f} ms p90 {np.percentile(cpu, 90):.1f} ms | "
             f"wall median {np.median(wall):.1f} ms p90 {np.percentile(wall, 90):.1f} ms min {wall.min():.1f} ms  {verdict}"
         )
@@ -170,6 +185,10 @@ def main() -> None:
             f"    CPU per stage: arm render exo {tm(lambda: syn.arm.render(qf, kx, c2w, res, res)):.1f} ms, "
             f"ego {tm(lambda: syn.arm.render(qf, ec.intrinsic, wc, res, res)):.1f} ms; "
             f"background ego (uncached) {tm(lambda: syn.background._render(np.asarray(ec.intrinsic), wc, res, res)):.1f} ms; "
+            + (f"anchor layer lookup {tm(lambda: lay.lookup(np.asarray(ec.intrinsic, np.float64), wc, bgd)):.1f} ms; "
+               if (lay := syn._ego_layers.get(next(iter(syn.ego_cameras)))) is not None
+               and (bgd := _bg_depth(syn, ec, wc, res)) is not None else "")
+            + 
             f"background points {len(syn.stores.background)}"
         )
         syn.close()

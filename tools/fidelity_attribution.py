@@ -12,6 +12,11 @@ each mix from ``gt`` says how much that part of the synthesis moves the policy:
 - ``reg_arm`` / ``reg_bg`` / ``reg_obj``: the simulator's images and state, except one
   region of the wrist view (by the synthesizer's owner map: arm, background, objects)
   taken from the synthesized view;
+- ``reg_warp``: as ``reg_bg``, but the background region is the anchor's real wrist frame
+  forward-warped by its own depth to the imagined camera pose (its arm and object pixels
+  dropped), the synthesized background only where the warp leaves a hole;
+- ``synth_warp``: everything synthesized, with the wrist background replaced by that warp
+  where it has a pixel (what a synthesizer that prefers the latest wrist view would give);
 - ``gt``: the ground-truth rollout again (must give 0: the rollouts are deterministic).
 
     .venv/bin/python tools/fidelity_attribution.py --policy CKPT --seeds 5,8,13,22 \\
@@ -31,11 +36,32 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-VARIANTS = ("synth", "wristGT", "baseGT", "stateGT", "reg_arm", "reg_bg", "reg_obj", "gt")
+VARIANTS = ("synth", "wristGT", "baseGT", "stateGT", "reg_arm", "reg_bg", "reg_obj", "reg_warp", "synth_warp", "gt")
 
 
-def _mix(synth_fn, gt_fn, synth, variant: str):
-    """The SynthFn of one variant (see the module docstring)."""
+def warp_background(frame, labels, synth, q) -> tuple[np.ndarray, np.ndarray]:
+    """The background pixels (not arm, not a movable object) of a real wrist frame,
+    forward-warped by their depth to the wrist camera at imagined joints ``q``: rgb [H,W,3]
+    and coverage mask [H,W] (z-buffered splat, one pass of gap filling)."""
+    from corevla.synth.splat import fill_gaps, project_points
+    from corevla.synth.voxels import unproject
+
+    pts, _, valid = unproject(frame)
+    ids = np.fromiter([*labels.arm_ids, *labels.object_ids.values()], np.int64)
+    keep = valid & ~np.isin(np.asarray(frame.segmentation).reshape(-1), ids)
+    c2w = np.asarray(frame.cam2world, np.float64)
+    world = pts[keep] @ c2w[:3, :3].T + c2w[:3, 3]
+    size = 2.0 * pts[keep, 2] / float(frame.intrinsic[0, 0])  # two source pixels: no grid of holes when the view closes in
+    ec = synth.ego_cameras["wrist"]
+    target = synth.arm_model.camera_pose(synth.arm_model.full_qpos(q), ec.mount)
+    lay = project_points(world, frame.rgb.reshape(-1, 3)[keep], ec.intrinsic, target, ec.height, ec.width, size)
+    lay = fill_gaps(lay)
+    return lay.rgb, lay.mask
+
+
+def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None):
+    """The SynthFn of one variant (see the module docstring); ``anchor_wrist``: (CameraFrame,
+    SegLabels) of the anchor's wrist camera, for the warp variants."""
     from corevla.synth.exo import OWNER_ARM, OWNER_NONE
     from corevla.types import Observation
 
@@ -43,6 +69,24 @@ def _mix(synth_fn, gt_fn, synth, variant: str):
         return synth_fn
     if variant == "gt":
         return gt_fn
+    if variant in ("reg_warp", "synth_warp"):
+
+        def warped(q, objects, held):
+            s = synth_fn(q, objects, held)
+            bg = synth.last_stats.owner["wrist"] == OWNER_NONE
+            rgb, cover = warp_background(*anchor_wrist, synth, q)
+            if variant == "synth_warp":
+                wrist = s.images["wrist"].copy()
+            else:
+                g = gt_fn(q, objects, held)
+                wrist = g.images["wrist"].copy()
+                wrist[bg] = s.images["wrist"][bg]
+            use = bg & cover
+            wrist[use] = rgb[use]
+            base = s if variant == "synth_warp" else g
+            return Observation(images={**base.images, "wrist": wrist}, state=base.state)
+
+        return warped
 
     def fn(q, objects, held):
         s, g = synth_fn(q, objects, held), gt_fn(q, objects, held)
@@ -117,7 +161,7 @@ def main(argv=None) -> None:
                 res = {}
                 for v in variants:
                     try:
-                        r = roll(_mix(synth_fn, gt_fn, a.synth, v))
+                        r = roll(_mix(synth_fn, gt_fn, a.synth, v, (a.obs.frames["wrist"], a.labels["wrist"])))
                     except SynthesisError as e:
                         res[v] = f"{type(e).__name__}: {e}"
                         continue

@@ -1,10 +1,12 @@
 """tools/fidelity_attribution.py: same-noise rollouts on mixed observations, one JSON line per anchor."""
 
+import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.sim
@@ -16,12 +18,12 @@ TOOL = str(ROOT / "tools" / "fidelity_attribution.py")
 def test_attribution_replays_gt_exactly_and_records_each_variant(tmp_path):
     out = tmp_path / "attr.jsonl"
     run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1",
-                          "--variants", "gt,synth,reg_bg", "--out", str(out)], capture_output=True, text=True, timeout=600)
+                          "--variants", "gt,synth,reg_bg,synth_warp", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     rec = json.loads(out.read_text().splitlines()[0])
-    assert rec["seed"] == 1 and set(rec["variants"]) == {"gt", "synth", "reg_bg"}
+    assert rec["seed"] == 1 and set(rec["variants"]) == {"gt", "synth", "reg_bg", "synth_warp"}
     assert rec["variants"]["gt"]["div_cm"] == 0.0  # the same noise seed on GT renders replays the reference
-    for v in ("synth", "reg_bg"):
+    for v in ("synth", "reg_bg", "synth_warp"):
         assert isinstance(rec["variants"][v], str) or rec["variants"][v]["div_cm"] >= 0.0
 
 
@@ -29,3 +31,30 @@ def test_attribution_rejects_an_unknown_variant(tmp_path):
     run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1",
                           "--variants", "synth,wrist", "--out", str(tmp_path / "a.jsonl")], capture_output=True, text=True)
     assert run.returncode != 0 and "unknown variants ['wrist']" in run.stderr
+
+
+def test_warp_of_the_anchor_wrist_frame(load_benchmark):
+    """At the anchor's own joints the warp gives back the frame's background pixels; at other
+    joints it covers less (what the view newly sees is left to the synthesizer)."""
+    from corevla.envs.langswitch.env import LangSwitchEnv
+
+    sf = load_benchmark("bench_synth_fidelity")
+    spec = importlib.util.spec_from_file_location("fidelity_attribution", TOOL)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    env = LangSwitchEnv(camera_size=128)
+    try:
+        _, _, a, _ = next(iter(sf.iter_anchors(env, 1, set(), capture_every=8)))
+        frame, labels = a.obs.frames["wrist"], a.labels["wrist"]
+        seg = np.asarray(frame.segmentation)
+        bg = (frame.depth > 0) & ~np.isin(seg, [*labels.arm_ids, *labels.object_ids.values()])
+        rgb, cover = tool.warp_background(frame, labels, a.synth, a.q)
+        assert cover[bg].all() and not cover[~bg].all()
+        assert np.abs(rgb[bg].astype(int) - frame.rgb[bg].astype(int)).mean() < 8  # 2-pixel splats shift by <= 1 px
+        q = a.q.copy()
+        q[4] += 0.15
+        _, moved = tool.warp_background(frame, labels, a.synth, q)
+        assert 0.3 < moved.mean() < cover.mean()
+        a.synth.close()
+    finally:
+        env.close()

@@ -185,3 +185,31 @@ def test_typed_errors(toy, arm_model, synth):
         synth.synthesize(Q0, {"cube": np.eye(3)})
     with pytest.raises(SynthesisInputError, match="both"):
         Synthesizer(["cube"], ["a"], {"a": EgoCamera(HAND, KW, RES, RES)}, arm=arm_model)
+
+
+def test_wrist_anchor_layer_keeps_the_real_wrist_frame_colours(toy, arm_model):
+    """With the anchor's wrist frame, the wrist view's background takes that frame's colours
+    wherever it saw the same surface (ego.AnchorLayer): at the anchor pose it reproduces the
+    frame's background far better than the stores alone, and near it it is closer to the truth."""
+    scene, poses = toy
+    kx, cx = exo_camera(RES)
+    lab = scene.labels()
+    anchor = _gt(toy, arm_model, Q0, poses)
+    q_near = Q0 + np.array([0.05, 0.03, -0.02, 0.0, 0.04, 0.05, 0.0])
+    gt_near = _gt(toy, arm_model, q_near, poses)
+    out = {}
+    for layer in (True, False):
+        syn = Synthesizer(["cube", "block"], ["base"], {"hand": EgoCamera(HAND, KW, RES, RES)}, arm=arm_model,
+                          ego_anchor_layer=layer)
+        for q in capture_poses(6):
+            syn.capture(_gt(toy, arm_model, q, poses), {"base": lab, "hand": lab}, poses)
+        syn.flush()
+        syn.set_anchor(anchor, {"base": lab, "hand": lab}, Q0, poses)
+        out[layer] = (syn.synthesize(Q0, poses)["hand"], syn.synthesize(q_near, poses)["hand"])
+        again = syn.synthesize(q_near, poses)["hand"]
+        assert np.array_equal(again, out[layer][1])  # still deterministic
+        syn.close()
+    bg = ~np.isin(anchor["hand"].segmentation, [*lab.arm_ids, *lab.object_ids.values()])
+    on, off = _l1(out[True][0], anchor["hand"].rgb, bg), _l1(out[False][0], anchor["hand"].rgb, bg)
+    assert on < 0.5 * off and on < 5.0
+    assert _l1(out[True][1], gt_near["hand"].rgb) < 0.8 * _l1(out[False][1], gt_near["hand"].rgb)  # 6.6 vs 13.6

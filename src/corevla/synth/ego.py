@@ -3,6 +3,14 @@
 Paper, App. "Observation Synthesis Details", Egocentric view: background first (cached),
 then objects with z-buffered layering, then despeckling of sparse pixels, plate filling
 and inpainting; the arm is composited last from the forward-kinematic render.
+
+Option (off by default, ``Synthesizer(ego_anchor_layer=True)``): the background store gives
+the geometry, and each background pixel takes its colour from the real wrist frame at the
+anchor wherever that frame saw the same surface point (:class:`AnchorLayer`, a backward warp
+at the frame's native resolution); the store's 2 mm voxel colours remain where it did not.
+The imagined wrist camera stays near its anchor pose for the 15-tick rollout, so this keeps
+the table's texture and shading as the wrist camera saw them (the store's first-seen colours
+often come from the base camera). Its measured effect is in docs/synthesis.md.
 """
 
 from __future__ import annotations
@@ -16,7 +24,58 @@ from corevla.synth.background import BackgroundRenderer
 from corevla.synth.exo import OWNER_ARM, OWNER_NONE
 from corevla.synth.inpaint import Inpainter
 from corevla.synth.objects import render_objects
-from corevla.synth.voxels import SceneStores, pixel_rays
+from corevla.synth.voxels import SceneStores, SegLabels, pixel_rays
+from corevla.types import CameraFrame
+
+# a store surface point within max(LAYER_DEPTH_TOL, LAYER_DEPTH_REL * depth) of the anchor
+# frame's own depth there is the point the frame shows; farther, something else was in front
+# of it at the anchor. The relative part follows the background's level-of-detail voxels,
+# which grow with distance (up to 3 px, about 5 % of the depth at 128 px).
+LAYER_DEPTH_TOL = 0.01
+LAYER_DEPTH_REL = 0.05
+
+
+@dataclass(frozen=True)
+class AnchorLayer:
+    """The background pixels (neither arm nor a movable object) of a real wrist frame, for
+    a backward warp: each imagined background pixel's store surface point is looked up in
+    this frame and takes its colour where the frame saw that same point."""
+
+    rgb: np.ndarray  # [H,W,3] uint8
+    depth: np.ndarray  # [H,W] float32, 0 where not background or invalid
+    intrinsic: np.ndarray  # [3,3]
+    world2cam: np.ndarray  # [4,4]
+
+    @classmethod
+    def from_frame(cls, frame: CameraFrame, labels: SegLabels) -> "AnchorLayer":
+        d = np.asarray(frame.depth, np.float32)
+        ids = np.fromiter([*labels.arm_ids, *labels.object_ids.values()], np.int64)
+        keep = np.isfinite(d) & (d > 0) & ~np.isin(np.asarray(frame.segmentation), ids)
+        return cls(np.asarray(frame.rgb, np.uint8), np.where(keep, d, np.float32(0)),
+                   np.asarray(frame.intrinsic, np.float64), np.linalg.inv(np.asarray(frame.cam2world, np.float64)))
+
+    def lookup(self, intrinsic: np.ndarray, cam2world: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Colours [M,3] and flat pixel indices [M] of the pixels with a finite ``depth`` (along
+        the optical axis of the camera at ``cam2world``) whose surface point this frame saw."""
+        h, w = depth.shape
+        d = depth.reshape(-1)
+        flat = np.flatnonzero(np.isfinite(d))
+        r, c = np.divmod(flat, w)
+        z = d[flat]
+        pts = np.stack([(c - intrinsic[0, 2]) / intrinsic[0, 0] * z, (r - intrinsic[1, 2]) / intrinsic[1, 1] * z, z], 1)
+        rel = self.world2cam @ cam2world  # this camera's frame -> the anchor camera's frame
+        cam = pts.astype(np.float32) @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
+        za = cam[:, 2]
+        front = np.flatnonzero(za > 1e-3)
+        cam, za = cam[front], za[front]
+        u = np.rint(self.intrinsic[0, 0] * cam[:, 0] / za + self.intrinsic[0, 2]).astype(np.int64)
+        v = np.rint(self.intrinsic[1, 1] * cam[:, 1] / za + self.intrinsic[1, 2]).astype(np.int64)
+        ah, aw = self.depth.shape
+        inside = np.flatnonzero((u >= 0) & (u < aw) & (v >= 0) & (v < ah))
+        u, v, za, front = u[inside], v[inside], za[inside], front[inside]
+        seen = self.depth[v, u]
+        ok = (seen > 0) & (np.abs(seen - za) < np.maximum(LAYER_DEPTH_TOL, LAYER_DEPTH_REL * za))
+        return self.rgb[v[ok], u[ok]], flat[front[ok]]
 
 
 @dataclass
@@ -63,12 +122,18 @@ def synthesize_ego(
     width: int,
     arm: ArmRender,
     inpainter: Inpainter,
+    anchor_layer: AnchorLayer | None = None,
 ) -> tuple[np.ndarray, EgoDebug]:
-    """One wrist-camera frame of the imagined state at the FK camera pose ``cam2world``."""
+    """One wrist-camera frame of the imagined state at the FK camera pose ``cam2world``;
+    ``anchor_layer``: the anchor's real wrist frame, whose colour replaces the store's on
+    every background pixel whose surface point that frame saw."""
     h, w = int(height), int(width)
     bg = background.render(intrinsic, cam2world, h, w)
     rgb = bg.rgb.copy()
     depth = np.where(bg.mask, bg.depth, np.float32(np.inf))
+    if anchor_layer is not None:
+        col, flat = anchor_layer.lookup(np.asarray(intrinsic, np.float64), np.asarray(cam2world, np.float64), depth)
+        rgb.reshape(-1, 3)[flat] = col
     names = [n for n in stores.objects if n in poses and len(stores.object_stores[n])]
     owner = np.full((h, w), OWNER_NONE, np.int16)
     if names:

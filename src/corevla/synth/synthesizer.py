@@ -12,13 +12,15 @@ ground-truth frame is never substituted.
 
 from __future__ import annotations
 
+import os
+
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from corevla.synth.arm import ArmModel, ArmRenderer, WristMount
 from corevla.synth.background import BackgroundRenderer
-from corevla.synth.ego import synthesize_ego
+from corevla.synth.ego import AnchorLayer, synthesize_ego
 from corevla.synth.errors import SynthesisError, SynthesisInputError
 from corevla.synth.exo import ExoAnchor, synthesize_exo
 from corevla.synth.inpaint import Inpainter
@@ -90,6 +92,7 @@ class Synthesizer:
         max_hole_fraction: float = 0.5,
         displaced_pos_tol: float = 1e-3,
         displaced_rot_tol: float = 1e-2,
+        ego_anchor_layer: bool | None = None,
     ):
         overlap = set(exo_cameras) & set(ego_cameras)
         if overlap:
@@ -105,6 +108,10 @@ class Synthesizer:
         self.background = BackgroundRenderer(self.stores.background)
         self.max_hole_fraction = float(max_hole_fraction)
         self.pos_tol, self.rot_tol = float(displaced_pos_tol), float(displaced_rot_tol)
+        if ego_anchor_layer is None:  # off unless COREVLA_EGO_ANCHOR_LAYER=1 (benchmarks that build synthesizers deep inside)
+            ego_anchor_layer = os.environ.get("COREVLA_EGO_ANCHOR_LAYER", "0") == "1"
+        self.ego_anchor_layer = bool(ego_anchor_layer)
+        self._ego_layers: dict[str, AnchorLayer] = {}
         self._anchor: dict[str, ExoAnchor] = {}
         self._anchor_poses: dict[str, np.ndarray] = {}
         self._anchor_q: np.ndarray | None = None
@@ -127,7 +134,9 @@ class Synthesizer:
     def set_anchor(
         self, frames: dict[str, CameraFrame], labels: dict[str, SegLabels], qpos: np.ndarray, object_poses: dict
     ) -> None:
-        """Fix the anchor: real frames of the exocentric cameras, the arm q and object poses."""
+        """Fix the anchor: real frames of the exocentric cameras, the arm q and object poses.
+        With ``ego_anchor_layer``, wrist frames among ``frames`` (with labels) recolour the
+        egocentric views' background (:class:`~corevla.synth.ego.AnchorLayer`)."""
         missing = [c for c in self.exo_cameras if c not in frames or c not in labels]
         if missing:
             raise SynthesisInputError(f"anchor lacks frames or labels for exocentric cameras {missing}")
@@ -145,7 +154,13 @@ class Synthesizer:
                 np.asarray(f.segmentation), np.fromiter(labels[cam].arm_ids, np.int64, len(labels[cam].arm_ids))
             )
             anchors[cam] = ExoAnchor(f, labels[cam], fk | seg_arm, poses)
-        self._anchor, self._anchor_poses = anchors, poses
+        layers = {}
+        if self.ego_anchor_layer:
+            for cam in self.ego_cameras:
+                if cam in frames and cam in labels:
+                    check_frame(frames[cam], cam)
+                    layers[cam] = AnchorLayer.from_frame(frames[cam], labels[cam])
+        self._anchor, self._anchor_poses, self._ego_layers = anchors, poses, layers
         self._anchor_q = self.arm_model.full_qpos(qpos)
         self._grasps = {}
 
@@ -230,7 +245,8 @@ class Synthesizer:
                 c2w = self.arm_model.camera_pose(q, ec.mount)
                 arm = self.arm.render(q, ec.intrinsic, c2w, ec.height, ec.width)
                 img, dbg = synthesize_ego(
-                    self.stores, self.background, poses, ec.intrinsic, c2w, ec.height, ec.width, arm, self.inpainter
+                    self.stores, self.background, poses, ec.intrinsic, c2w, ec.height, ec.width, arm, self.inpainter,
+                    anchor_layer=self._ego_layers.get(cam),
                 )
                 out[cam] = img
                 stats.hole_fraction[cam], stats.backend[cam] = float(dbg.holes.mean()), dbg.backend
