@@ -43,12 +43,12 @@ def warp_background(frame, labels, synth, q) -> tuple[np.ndarray, np.ndarray]:
     """The background pixels (not arm, not a movable object) of a real wrist frame,
     forward-warped by their depth to the wrist camera at imagined joints ``q``: rgb [H,W,3]
     and coverage mask [H,W] (z-buffered splat, one pass of gap filling)."""
+    from corevla.synth.ego import background_pixels
     from corevla.synth.splat import fill_gaps, project_points
     from corevla.synth.voxels import unproject
 
-    pts, _, valid = unproject(frame)
-    ids = np.fromiter([*labels.arm_ids, *labels.object_ids.values()], np.int64)
-    keep = valid & ~np.isin(np.asarray(frame.segmentation).reshape(-1), ids)
+    pts, _, _ = unproject(frame)
+    keep = background_pixels(frame, labels).reshape(-1)
     c2w = np.asarray(frame.cam2world, np.float64)
     world = pts[keep] @ c2w[:3, :3].T + c2w[:3, 3]
     size = 2.0 * pts[keep, 2] / float(frame.intrinsic[0, 0])  # two source pixels: no grid of holes when the view closes in

@@ -37,6 +37,7 @@ def test_warp_of_the_anchor_wrist_frame(load_benchmark):
     """At the anchor's own joints the warp gives back the frame's background pixels; at other
     joints it covers less (what the view newly sees is left to the synthesizer)."""
     from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.synth.ego import background_pixels
 
     sf = load_benchmark("bench_synth_fidelity")
     spec = importlib.util.spec_from_file_location("fidelity_attribution", TOOL)
@@ -46,8 +47,7 @@ def test_warp_of_the_anchor_wrist_frame(load_benchmark):
     try:
         _, _, a, _ = next(iter(sf.iter_anchors(env, 1, set(), capture_every=8)))
         frame, labels = a.obs.frames["wrist"], a.labels["wrist"]
-        seg = np.asarray(frame.segmentation)
-        bg = (frame.depth > 0) & ~np.isin(seg, [*labels.arm_ids, *labels.object_ids.values()])
+        bg = background_pixels(frame, labels)
         rgb, cover = tool.warp_background(frame, labels, a.synth, a.q)
         assert cover[bg].all() and not cover[~bg].all()
         assert np.abs(rgb[bg].astype(int) - frame.rgb[bg].astype(int)).mean() < 8  # 2-pixel splats shift by <= 1 px

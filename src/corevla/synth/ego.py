@@ -35,6 +35,13 @@ LAYER_DEPTH_TOL = 0.01
 LAYER_DEPTH_REL = 0.05
 
 
+def background_pixels(frame: CameraFrame, labels: SegLabels) -> np.ndarray:
+    """[H,W] bool: valid depth, and neither an arm link nor a movable object."""
+    d = np.asarray(frame.depth, np.float32)
+    ids = np.fromiter([*labels.arm_ids, *labels.object_ids.values()], np.int64)
+    return np.isfinite(d) & (d > 0) & ~np.isin(np.asarray(frame.segmentation), ids)
+
+
 @dataclass(frozen=True)
 class AnchorLayer:
     """The background pixels (neither arm nor a movable object) of a real wrist frame, for
@@ -48,16 +55,14 @@ class AnchorLayer:
 
     @classmethod
     def from_frame(cls, frame: CameraFrame, labels: SegLabels) -> "AnchorLayer":
-        d = np.asarray(frame.depth, np.float32)
-        ids = np.fromiter([*labels.arm_ids, *labels.object_ids.values()], np.int64)
-        keep = np.isfinite(d) & (d > 0) & ~np.isin(np.asarray(frame.segmentation), ids)
-        return cls(np.asarray(frame.rgb, np.uint8), np.where(keep, d, np.float32(0)),
+        keep = background_pixels(frame, labels)
+        return cls(np.asarray(frame.rgb, np.uint8), np.where(keep, np.asarray(frame.depth, np.float32), np.float32(0)),
                    np.asarray(frame.intrinsic, np.float64), np.linalg.inv(np.asarray(frame.cam2world, np.float64)))
 
     def lookup(self, intrinsic: np.ndarray, cam2world: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Colours [M,3] and flat pixel indices [M] of the pixels with a finite ``depth`` (along
         the optical axis of the camera at ``cam2world``) whose surface point this frame saw."""
-        h, w = depth.shape
+        w = depth.shape[1]
         d = depth.reshape(-1)
         flat = np.flatnonzero(np.isfinite(d))
         r, c = np.divmod(flat, w)

@@ -13,7 +13,6 @@ ground-truth frame is never substituted.
 from __future__ import annotations
 
 import os
-
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -108,7 +107,7 @@ class Synthesizer:
         self.background = BackgroundRenderer(self.stores.background)
         self.max_hole_fraction = float(max_hole_fraction)
         self.pos_tol, self.rot_tol = float(displaced_pos_tol), float(displaced_rot_tol)
-        if ego_anchor_layer is None:  # off unless COREVLA_EGO_ANCHOR_LAYER=1 (benchmarks that build synthesizers deep inside)
+        if ego_anchor_layer is None:  # off unless COREVLA_EGO_ANCHOR_LAYER=1 (for benchmarks)
             ego_anchor_layer = os.environ.get("COREVLA_EGO_ANCHOR_LAYER", "0") == "1"
         self.ego_anchor_layer = bool(ego_anchor_layer)
         self._ego_layers: dict[str, AnchorLayer] = {}
