@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-DEMO_PAIR, DEMO_TIMING, DEMO_SEED = "pick-push", "mid", 2001  # see docs/results.md: bare fails, CoRe recovers
+DEMO_PAIR, DEMO_TIMING, DEMO_SEED = "place-push", "shallow", 2019  # docs/results.md, session 38: bare fails, CoRe recovers
 
 
 def demo_policy(policy: str = "minivla", bank: str | Path | None = None) -> tuple[str, str, Path | None, str]:
@@ -38,7 +38,8 @@ def demo_policy(policy: str = "minivla", bank: str | Path | None = None) -> tupl
     if (STAND_IN / WEIGHTS_FILE).is_file() and bank_file is not None:
         return (str(STAND_IN), STAND_IN_KEY, bank_file,
                 f"The bundled weights do not ship yet (issue 3); this runs the stand-in {STAND_IN_KEY}, the best "
-                "committed checkpoint (No-Switch 78 %: it never completes a stack), with its detection bank.")
+                "committed checkpoint (No-Switch 83 %: pick, place, pull and push 98-100 %, stack 20 %), with its "
+                "detection bank.")
     return policy, policy, None, ""
 
 

@@ -34,7 +34,7 @@ BUNDLED_BANK = BUNDLED_WEIGHTS.parent / "bank.npz"
 # best committed work-in-progress checkpoint and its bank instead: the stand-in. It lives in
 # the repository checkout (checkpoints/), not in an installed package; STAND_IN_KEY is its
 # name in envs/langswitch/min_completion.json and in the committed eval stores (results/).
-STAND_IN_KEY = "checkpoints/minivla_r10v_s20"
+STAND_IN_KEY = "checkpoints/minivla_s33_robotface250"
 STAND_IN = Path(__file__).resolve().parents[4] / STAND_IN_KEY
 
 
