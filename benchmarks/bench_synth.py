@@ -28,7 +28,7 @@ from corevla.synth.arm import MANISKILL_HAND_CAMERA, ArmModel, ArmRenderer  # no
 from corevla.synth.toyscene import ToyScene, look_at, pinhole  # noqa: E402
 
 
-def build(res: int, arm: ArmModel, seed: int = 0, layer: bool = True):
+def build(res: int, arm: ArmModel, seed: int = 0, layer: bool = False):
     scene = ToyScene(ArmRenderer(arm), {"cube": (0.05, 0.05, 0.05), "block": (0.08, 0.04, 0.04)}, seed=seed)
     poses = {"cube": scene.resting_pose("cube", 0.45, 0.1, 0.3), "block": scene.resting_pose("block", 0.4, -0.15, -0.2)}
     kx, cx = pinhole(res, res, np.deg2rad(60)), look_at([1.1, 0.5, 0.65], [0.35, 0.0, 0.05])
@@ -51,7 +51,7 @@ def build(res: int, arm: ArmModel, seed: int = 0, layer: bool = True):
     return syn, scene, poses, q0
 
 
-def build_langswitch(res: int, arm_unused=None, seed: int = 0, layer: bool = True):
+def build_langswitch(res: int, arm_unused=None, seed: int = 0, layer: bool = False):
     """The same protocol on LangSwitch frames (SAPIEN renders), when the simulator is set up."""
 
     import torch
@@ -181,15 +181,17 @@ def main() -> None:
                 ts.append(time.process_time() - t0)
             return np.median(ts) * 1e3
 
+        lay = syn._ego_layers.get(next(iter(syn.ego_cameras)))
+        if lay is not None:
+            bgd = _bg_depth(syn, ec, wc, res)
+            layer_stage = f"anchor layer lookup {tm(lambda: lay.lookup(np.asarray(ec.intrinsic, np.float64), wc, bgd)):.1f} ms; "
+        else:
+            layer_stage = ""
         print(
             f"    CPU per stage: arm render exo {tm(lambda: syn.arm.render(qf, kx, c2w, res, res)):.1f} ms, "
             f"ego {tm(lambda: syn.arm.render(qf, ec.intrinsic, wc, res, res)):.1f} ms; "
             f"background ego (uncached) {tm(lambda: syn.background._render(np.asarray(ec.intrinsic), wc, res, res)):.1f} ms; "
-            + (f"anchor layer lookup {tm(lambda: lay.lookup(np.asarray(ec.intrinsic, np.float64), wc, bgd)):.1f} ms; "
-               if (lay := syn._ego_layers.get(next(iter(syn.ego_cameras)))) is not None
-               and (bgd := _bg_depth(syn, ec, wc, res)) is not None else "")
-            + 
-            f"background points {len(syn.stores.background)}"
+            f"{layer_stage}background points {len(syn.stores.background)}"
         )
         syn.close()
 

@@ -90,6 +90,7 @@ def main(argv=None) -> None:
         det = Detector(load_bank(args.bank, policy_name=policy.metadata.name,
                                  latent_dim=policy.metadata.latent_dim, samples=args.samples))
     cfg = policy.cfg
+    pool = policy.model.pool_steps  # over the Euler-step axis, as the policy's latent is pooled
     env = LangSwitchEnv(camera_size=cfg.image_size[0])
     result = dict(policy=args.policy, timing=args.timing, seeds=seeds, every=args.every, samples=args.samples,
                   euler_steps=cfg.euler_steps, pairs={})
@@ -116,7 +117,7 @@ def main(argv=None) -> None:
                         old_l.append(ho.mean(axis=0))
                         if det is not None:  # Eq. 2 on the step-pooled [K, D], as the detector sees it
                             for key, h, ins in (("new", hn, spec.new), ("old", ho, spec.old)):
-                                margin[key].append(det.score(h.mean(axis=1), ins.skill) / det.threshold(ins.skill))
+                                margin[key].append(det.score(pool(h), ins.skill) / det.threshold(ins.skill))
                     queries_after += 1
                 if env.step(ctl.act()):
                     break
@@ -126,7 +127,7 @@ def main(argv=None) -> None:
             family=PAIR_BY_NAME[pair].family,
             queries=len(new),
             per_step=[sensitivity(new[:, i], old[:, i]) for i in range(new.shape[1])],
-            pooled=sensitivity(new.mean(axis=1), old.mean(axis=1)),
+            pooled=sensitivity(pool(new), pool(old)),
         )
         if det is not None:
             result["pairs"][pair].update(margin_new=float(np.mean(margin["new"])), margin_old=float(np.mean(margin["old"])))

@@ -202,7 +202,7 @@ def test_per_step_latents_pool_to_the_policy_latent(policy, frames):
         x0, pooled = policy.model.sample(prefix, bias, eps[None])
     assert steps.shape == (1, 3, cfg.euler_steps, cfg.expert_width)
     assert torch.equal(x, x0)
-    np.testing.assert_allclose(steps.mean(dim=2)[0].numpy(), out.latent, atol=1e-6)
+    np.testing.assert_allclose(policy.model.pool_steps(steps[0].numpy()), out.latent, atol=1e-6)
     np.testing.assert_allclose(pooled[0].numpy(), out.latent, atol=1e-6)
     assert (steps[0, :, 0] - steps[0, :, -1]).abs().max() > 1e-4  # the steps do differ
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -441,6 +442,13 @@ class MiniVLA(nn.Module):
         if self.cfg.latent_pool == "all":
             latent = latent / steps
         return x.view(b, n, hl, ad), latent.view(b, n, -1)
+
+    def pool_steps(self, latent: np.ndarray, axis: int = -2) -> np.ndarray:
+        """Pool per-Euler-step latents (``sample(per_step=True)`` as numpy, steps on ``axis``)
+        as :meth:`sample` pools them: the mean (latent_pool="all") or the last step ("last")."""
+        if self.cfg.latent_pool == "all":
+            return latent.mean(axis=axis)
+        return np.take(latent, -1, axis=axis)
 
     def flow_matching_loss(
         self, prefix: torch.Tensor, bias: torch.Tensor | None, target: torch.Tensor, noise: torch.Tensor,
