@@ -9,8 +9,12 @@ moving, one object displaced, one object held every other tick). Prints the medi
 breakdown. The anchor includes the wrist frame, as in the CoRe loop. ``--anchor-layer``
 times the default synthesizer (``off``), one with the wrist view's optional anchor layer
 (``on``, ``corevla.synth.ego.AnchorLayer``), or both side by side (``both``, the default).
+``--raster both`` times the arm's compiled rasteriser and the numpy reference it replaced
+on the same synthesizer, alternating tick by tick, and prints their ratio (this host's
+speed drifts by a third between runs, so only a paired ratio compares them).
 
-    taskset -c 1 .venv/bin/python benchmarks/bench_synth.py [--ticks 40] [--res 128 224] [--scene toy|langswitch] [--anchor-layer on|off|both]
+    taskset -c 1 .venv/bin/python benchmarks/bench_synth.py [--ticks 40] [--res 128 224] [--scene toy|langswitch]
+        [--anchor-layer on|off|both] [--raster numba|numpy|both]
 """
 
 from __future__ import annotations
@@ -112,6 +116,8 @@ def main() -> None:
     )
     ap.add_argument("--anchor-layer", choices=["on", "off", "both"], default="both",
                     help="the wrist view's optional anchor layer: with it, without (the default synthesizer), or both")
+    ap.add_argument("--raster", choices=["numba", "numpy", "both"], default="numba",
+                    help="the arm rasteriser: compiled (default), the numpy reference, or both alternating tick by tick")
     args = ap.parse_args()
     import cv2
     import torch
@@ -146,25 +152,34 @@ def main() -> None:
             m[:2, 3] += [0.1 * a, -0.05 * a]
             p[moved] = m
             states.append((q, p, held if t % 2 else None))
-        syn.synthesize(*states[0])  # build caches
-        wall, cpu = [], []
-        for q, p, h in states:
-            t0, c0 = time.perf_counter(), time.process_time()
-            syn.synthesize(q, p, h)
-            wall.append((time.perf_counter() - t0) * 1e3)
-            cpu.append((time.process_time() - c0) * 1e3)
-        wall, cpu = np.array(wall), np.array(cpu)
+        rasters = ["numba", "numpy"] if args.raster == "both" else [args.raster]
+        for r in rasters:
+            syn.arm.rasterizer = r
+            syn.synthesize(*states[0])  # build caches (and load the compiled kernel)
+        wall, cpu = {r: [] for r in rasters}, {r: [] for r in rasters}
+        for i, (q, p, h) in enumerate(states):
+            for r in rasters if i % 2 == 0 else rasters[::-1]:  # alternate which goes first
+                syn.arm.rasterizer = r
+                if len(rasters) == 2:
+                    syn.background._cache.clear()  # both pay the tick's (pose-keyed) background render
+                t0, c0 = time.perf_counter(), time.process_time()
+                syn.synthesize(q, p, h)
+                wall[r].append((time.perf_counter() - t0) * 1e3)
+                cpu[r].append((time.process_time() - c0) * 1e3)
         tgt = targets.get(res)
-        verdict = (
-            ""
-            if tgt is None
-            else f"target <= {tgt:.0f} ms (CPU median): {'met' if np.median(cpu) <= tgt else 'NOT met'}"
-        )
-        print(
-            f"res {res}x{res} anchor layer {'on ' if layer else 'off'}  both views per imagined tick ({len(wall)} ticks): "
-            f"CPU median {np.median(cpu):.1f} ms p90 {np.percentile(cpu, 90):.1f} ms | "
-            f"wall median {np.median(wall):.1f} ms p90 {np.percentile(wall, 90):.1f} ms min {wall.min():.1f} ms  {verdict}"
-        )
+        for r in rasters:
+            w, c = np.array(wall[r]), np.array(cpu[r])
+            verdict = "" if tgt is None else f"target <= {tgt:.0f} ms (CPU median): {'met' if np.median(c) <= tgt else 'NOT met'}"
+            print(
+                f"res {res}x{res} anchor layer {'on ' if layer else 'off'} raster {r:5s}  both views per imagined tick "
+                f"({len(w)} ticks): CPU median {np.median(c):.1f} ms p90 {np.percentile(c, 90):.1f} ms | "
+                f"wall median {np.median(w):.1f} ms p90 {np.percentile(w, 90):.1f} ms min {w.min():.1f} ms  {verdict}"
+            )
+        if len(rasters) == 2:
+            ratio = np.array(cpu["numpy"]) / np.array(cpu["numba"])
+            print(f"    numpy / numba raster, paired per tick: CPU median ratio {np.median(ratio):.2f} "
+                  f"(medians {np.median(cpu['numpy']):.1f} / {np.median(cpu['numba']):.1f} ms)")
+        syn.arm.rasterizer = rasters[0]
         # stage breakdown on the last state
         q, p, h = states[-1]
         qf = arm.full_qpos(q)

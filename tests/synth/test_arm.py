@@ -109,7 +109,50 @@ def test_pyrender_backend_agrees_with_numpy_rasteriser(arm_model):
     assert np.mean(a.link[both] == b.link[both]) > 0.97
 
 
+@pytest.mark.parametrize("res", [128, 224])
+def test_compiled_rasteriser_matches_the_numpy_reference(arm_model, res):
+    """The numba kernel replays the reference's float32 edge functions and depths: the same
+    triangle, depth and barycentrics at every pixel but a handful of big-triangle edge
+    pixels (the reference walks those in float64 spans); and the arm renders agree."""
+    from corevla.synth.raster import rasterize, rasterize_numpy
+
+    rng = np.random.default_rng(res)
+    k = pinhole(res, res, np.deg2rad(55))
+    for eye in ([1.0, 0.6, 0.7], [0.5, -0.7, 0.4], [0.35, 0.1, 0.45]):  # the last one close up: big triangles
+        q = np.r_[Q0[:6] + rng.normal(0, 0.3, 6), 0.4]
+        c2w = look_at(eye, [0.2, 0.0, 0.2])
+        vc, _ = arm_model.posed_vertices(q, c2w)
+        a, b = rasterize(vc, arm_model.faces, k, res, res), rasterize_numpy(vc, arm_model.faces, k, res, res)
+        assert a.mask.sum() > 200
+        same = a.tri == b.tri
+        assert (~same).sum() <= max(3, 0.002 * a.mask.sum())
+        assert np.array_equal(a.depth[same], b.depth[same]) and np.array_equal(a.bary[same], b.bary[same])
+        ra = ArmRenderer(arm_model).render(q, k, c2w, res, res)
+        rb = ArmRenderer(arm_model, rasterizer="numpy").render(q, k, c2w, res, res)
+        assert np.mean(ra.rgb == rb.rgb) > 0.995 and np.mean(ra.link == rb.link) > 0.998
+
+
+def test_rasteriser_small_triangles_are_exact_and_ties_go_to_the_lower_index():
+    from corevla.synth.raster import rasterize, rasterize_numpy
+
+    rng = np.random.default_rng(0)
+    k = pinhole(64, 64, np.deg2rad(60))
+    centres = np.c_[rng.uniform(-0.4, 0.4, (300, 2)), rng.uniform(0.8, 1.5, 300)]
+    verts = (centres[:, None, :] + rng.normal(0, 0.04, (300, 3, 3))).reshape(-1, 3).astype(np.float32)
+    faces = np.arange(900).reshape(300, 3)
+    a, b = rasterize(verts, faces, k, 64, 64), rasterize_numpy(verts, faces, k, 64, 64)
+    assert a.mask.sum() > 400
+    for field in ("tri", "depth", "bary"):
+        assert np.array_equal(getattr(a, field), getattr(b, field)), field
+    twice = rasterize(verts, np.r_[faces, faces], k, 64, 64)  # exact duplicates tie everywhere
+    assert np.array_equal(twice.tri, a.tri)
+    with pytest.raises(ValueError, match="face indices"):
+        rasterize(verts, faces + 1, k, 64, 64)
+
+
 def test_bad_inputs(arm_model, monkeypatch, tmp_path):
+    with pytest.raises(SynthesisInputError, match="rasterizer must be one of"):
+        ArmRenderer(arm_model, rasterizer="opengl")
     with pytest.raises(SynthesisInputError, match="qpos must have"):
         arm_model.full_qpos(np.zeros(5))
     with pytest.raises(SynthesisInputError, match="non-finite"):

@@ -13,6 +13,27 @@ def _cloud(n, seed):
     return p.astype(np.float32), rng.integers(0, 256, (n, 3), dtype=np.uint8)
 
 
+@pytest.mark.parametrize("size", ["none", "scalar", "per_point"])
+def test_compiled_splat_and_gap_fill_give_the_numpy_references_bytes(size):
+    """The numba loops keep the same keys (depth bits, point index, footprint cell) and the
+    same neighbour order as the vectorised references: identical bytes, ties included."""
+    rng = np.random.default_rng(7)
+    pts, cols = _cloud(20000, 7)
+    pts[:40, 2] = -1.0  # behind the camera
+    pts[100:300] = pts[300:500]  # exact depth ties
+    pts[500:520, :2] = 5.0  # off the image
+    point_size = {"none": 0.0, "scalar": 0.02, "per_point": rng.uniform(0, 0.05, len(pts)).astype(np.float32)}[size]
+    a = splat_points(pts, cols, K, 64, 64, point_size=point_size)
+    b = splat_points(pts, cols, K, 64, 64, point_size=point_size, compiled=False)
+    for name in ("rgb", "depth", "index"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    sparse = splat_points(pts[::40], cols[::40], K, 64, 64, point_size=point_size)
+    fa, fb = fill_gaps(sparse, passes=2), fill_gaps(sparse, passes=2, compiled=False)
+    assert (fa.index >= 0).sum() > (sparse.index >= 0).sum()
+    for name in ("rgb", "depth", "index"):
+        assert np.array_equal(getattr(fa, name), getattr(fb, name)), name
+
+
 def test_same_points_same_bytes():
     p, c = _cloud(20000, 0)
     a = splat_points(p, c, K, 64, 64, point_size=0.01)

@@ -1,7 +1,7 @@
 """Forward-kinematic arm rendering (App. "Observation Synthesis Details", Arm rendering).
 
 The arm is drawn at any joint configuration from the robot's URDF and meshes: a
-pinocchio forward-kinematics chain places every link, and a deterministic numpy
+pinocchio forward-kinematics chain places every link, and a deterministic compiled
 rasteriser (:mod:`corevla.synth.raster`) draws the meshes for any calibrated camera,
 giving RGB, depth and a per-link segmentation mask. Meshes are decimated once at load
 (fast-simplification) and cached on disk. The Robotiq 2F-85 gripper is driven by one
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from corevla.synth.errors import SynthesisError, SynthesisInputError
-from corevla.synth.raster import rasterize
+from corevla.synth.raster import rasterize, rasterize_numpy
 from corevla.synth.splat import check_camera
 
 DEFAULT_XARM6_DIR = "/work/shared/assets/maniskill/robots/xarm6"
@@ -438,12 +438,30 @@ class ArmRender:
         return self.link >= 0
 
 
-class ArmRenderer:
-    """Render the arm at a joint configuration for any calibrated camera (numpy rasteriser)."""
+RASTERIZERS = {"numba": rasterize, "numpy": rasterize_numpy}
 
-    def __init__(self, model: ArmModel | None = None, lighting: Lighting = Lighting()):
+
+class ArmRenderer:
+    """Render the arm at a joint configuration for any calibrated camera.
+
+    ``rasterizer``: ``"numba"`` (the compiled default) or ``"numpy"`` (the vectorised
+    reference, for side-by-side benchmarks; same pixels up to ties on big triangles)."""
+
+    def __init__(self, model: ArmModel | None = None, lighting: Lighting = Lighting(), rasterizer: str = "numba"):
         self.model = model or ArmModel()
         self.lighting = lighting
+        self.rasterizer = rasterizer
+
+    @property
+    def rasterizer(self) -> str:
+        return self._rasterizer
+
+    @rasterizer.setter
+    def rasterizer(self, name: str) -> None:
+        if name not in RASTERIZERS:
+            raise SynthesisInputError(f"rasterizer must be one of {sorted(RASTERIZERS)}, got {name!r}")
+        self._rasterizer = name
+        self._rasterize = RASTERIZERS[name]
 
     def render(
         self, qpos: np.ndarray, intrinsic: np.ndarray, cam2world: np.ndarray, height: int, width: int
@@ -491,7 +509,7 @@ class ArmRenderer:
             return ArmRender(rgb, np.zeros((height, width), np.float32), link, list(m.link_names))
         vc, nl, faces = np.concatenate(vs), np.concatenate(ns), np.concatenate(fs)
         face_albedo, face_link = np.concatenate(albedo), np.concatenate(flink)
-        ras = rasterize(vc, faces, intrinsic, height, width, near=1e-3)
+        ras = self._rasterize(vc, faces, intrinsic, height, width, near=1e-3)
         hit = ras.mask
         if hit.any():
             tri = ras.tri[hit]

@@ -1,6 +1,11 @@
-"""A deterministic numpy triangle rasteriser with a z-buffer (used to render the arm).
+"""A deterministic triangle rasteriser with a z-buffer (used to render the arm).
 
-Small triangles are binned by the power-of-two size of their pixel bounding box and each
+:func:`rasterize` is a compiled (numba) loop over the triangles in index order: each one
+tests the pixel centres of its bounding box with float32 edge functions and writes a
+pixel when its perspective-correct depth is strictly nearer, so ties in depth go to the
+lower triangle index and the same input always gives the same bytes.
+:func:`rasterize_numpy` is the vectorised numpy reference it replaced (about ten times
+slower on the arm's 18k faces; kept for the agreement test). In the reference, small triangles are binned by the power-of-two size of their pixel bounding box and each
 bin tests all its candidate pixel centres at once with edge functions; large ones are
 walked row by row over their exact spans. Depth is interpolated
 perspective-correctly, and the nearest fragment per pixel wins through the same
@@ -12,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from corevla.synth.splat import zbuffer
@@ -71,8 +77,68 @@ def _scanline(t, coef, cmin, rmin, dw, dh, w, frag_pix, frag_tri, frag_b0, frag_
     frag_b1.append(b1)
 
 
-def _next_pow2(x: np.ndarray) -> np.ndarray:
-    return (1 << np.ceil(np.log2(np.maximum(x, 1))).astype(np.int64)).astype(np.int64)
+@numba.njit(cache=True, nogil=True)
+def _raster_kernel(v, f, fx, fy, cx, cy, near, h, w, cull, tri_img, depth_img, bary_img):  # pragma: no cover - compiled
+    """Fill tri_img [h*w] (-1), depth_img [h*w] (0) and bary_img [h*w,3] in place; float32
+    arithmetic in the same order as :func:`rasterize_numpy`'s small-triangle path."""
+    n_pix = h * w
+    zbuf = np.full(n_pix, np.inf, np.float32)
+    wb0 = np.zeros(n_pix, np.float32)
+    wb1 = np.zeros(n_pix, np.float32)
+    one = np.float32(1.0)
+    for t in range(f.shape[0]):
+        i0, i1, i2 = f[t, 0], f[t, 1], f[t, 2]
+        z0, z1, z2 = v[i0, 2], v[i1, 2], v[i2, 2]
+        if not (z0 > near and z1 > near and z2 > near):
+            continue
+        u0, u1, u2 = fx * v[i0, 0] / z0 + cx, fx * v[i1, 0] / z1 + cx, fx * v[i2, 0] / z2 + cx
+        y0, y1, y2 = fy * v[i0, 1] / z0 + cy, fy * v[i1, 1] / z1 + cy, fy * v[i2, 1] / z2 + cy
+        cmin = min(max(np.ceil(min(min(u0, u1), u2)), 0.0), w)
+        cmax = min(max(np.floor(max(max(u0, u1), u2)), -1.0), w - 1.0)
+        rmin = min(max(np.ceil(min(min(y0, y1), y2)), 0.0), h)
+        rmax = min(max(np.floor(max(max(y0, y1), y2)), -1.0), h - 1.0)
+        if cmax < cmin or rmax < rmin:
+            continue
+        area = (u1 - u0) * (y2 - y0) - (y1 - y0) * (u2 - u0)
+        if cull:
+            if not area > 0:
+                continue
+        elif not abs(area) > 1e-12:
+            continue
+        ox, oy = np.float64(cmin), np.float64(rmin)
+        U0, U1, U2 = np.float64(u0) - ox, np.float64(u1) - ox, np.float64(u2) - ox
+        V0, V1, V2 = np.float64(y0) - oy, np.float64(y1) - oy, np.float64(y2) - oy
+        inv = 1.0 / np.float64(area)
+        a0, b0c, e0 = np.float32((V1 - V2) * inv), np.float32((U2 - U1) * inv), np.float32((U1 * V2 - V1 * U2) * inv)
+        a1, b1c, e1 = np.float32((V2 - V0) * inv), np.float32((U0 - U2) * inv), np.float32((U2 * V0 - V2 * U0) * inv)
+        iz0, iz1, iz2 = one / z0, one / z1, one / z2
+        d0, d1 = iz0 - iz2, iz1 - iz2
+        c0, r0 = int(cmin), int(rmin)
+        for dr in range(int(rmax) - r0 + 1):
+            drf = np.float32(dr)
+            row = (r0 + dr) * w + c0
+            for dc in range(int(cmax) - c0 + 1):
+                dcf = np.float32(dc)
+                b0 = e0 + a0 * dcf + b0c * drf
+                b1 = e1 + a1 * dcf + b1c * drf
+                if b0 >= 0 and b1 >= 0 and b0 + b1 <= 1:
+                    depth = one / (iz2 + b0 * d0 + b1 * d1)
+                    p = row + dc
+                    if depth < zbuf[p]:
+                        zbuf[p] = depth
+                        tri_img[p] = t
+                        wb0[p] = b0
+                        wb1[p] = b1
+    for p in range(n_pix):
+        t = tri_img[p]
+        if t < 0:
+            continue
+        d = zbuf[p]
+        depth_img[p] = d
+        b0, b1 = wb0[p], wb1[p]
+        bary_img[p, 0] = b0 * (one / v[f[t, 0], 2]) * d
+        bary_img[p, 1] = b1 * (one / v[f[t, 1], 2]) * d
+        bary_img[p, 2] = (one - b0 - b1) * (one / v[f[t, 2], 2]) * d
 
 
 def rasterize(
@@ -84,7 +150,39 @@ def rasterize(
     near: float = 1e-3,
     cull_backfaces: bool = False,
 ) -> Raster:
-    """Rasterise triangles given camera-frame vertices [V,3] (OpenCV) and faces [F,3]."""
+    """Rasterise triangles given camera-frame vertices [V,3] (OpenCV) and faces [F,3]
+    (compiled; the first call in a process loads or compiles the kernel)."""
+    h, w = int(height), int(width)
+    v = np.ascontiguousarray(verts_cam, np.float32)
+    f = np.ascontiguousarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"rasterize needs vertices [V,3] and faces [F,3], got {v.shape} and {f.shape}")
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError(f"face indices must lie in [0, {len(v)}), got [{f.min()}, {f.max()}]")
+    k = np.asarray(intrinsic, np.float32)
+    tri_img = np.full(h * w, -1, np.int64)
+    depth_img = np.zeros(h * w, np.float32)
+    bary_img = np.zeros((h * w, 3), np.float32)
+    _raster_kernel(v, f, k[0, 0], k[1, 1], k[0, 2], k[1, 2], np.float32(near), h, w, bool(cull_backfaces),
+                   tri_img, depth_img, bary_img)
+    return Raster(tri_img.reshape(h, w), depth_img.reshape(h, w), bary_img.reshape(h, w, 3))
+
+
+def _next_pow2(x: np.ndarray) -> np.ndarray:
+    return (1 << np.ceil(np.log2(np.maximum(x, 1))).astype(np.int64)).astype(np.int64)
+
+
+def rasterize_numpy(
+    verts_cam: np.ndarray,
+    faces: np.ndarray,
+    intrinsic: np.ndarray,
+    height: int,
+    width: int,
+    near: float = 1e-3,
+    cull_backfaces: bool = False,
+) -> Raster:
+    """The vectorised numpy reference of :func:`rasterize` (same inputs and outputs; large
+    triangles walk exact float64 row spans, so edge pixels of those may differ)."""
     h, w = int(height), int(width)
     tri_img = np.full(h * w, -1, np.int64)
     depth_img = np.zeros(h * w, np.float32)

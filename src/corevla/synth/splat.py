@@ -1,10 +1,11 @@
 """Deterministic z-buffered point splatting (App. "Observation Synthesis Details", Inpainting).
 
 Duplicate writes to one pixel are resolved by depth, then by point index: each write
-carries the key ``float32(depth) bits << 32 | index`` and the pixel keeps the minimum
-(``np.minimum.at``). Positive float32 bit patterns order like their values, so the
-result depends only on the points, never on scheduling: the same state splats the same
-bytes.
+carries the key ``float32(depth) bits << 32 | index`` and the pixel keeps the minimum.
+Positive float32 bit patterns order like their values, so the result depends only on the
+points, never on scheduling: the same state splats the same bytes. The per-point and
+per-pixel loops are compiled (numba); ``*_numpy`` are the vectorised references they
+replaced, kept for the equality tests.
 
 Pixel convention (OpenCV): pixel (row r, col c) has its centre at (u, v) = (c, r), so a
 point at (u, v) lands on (round(v), round(u)).
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from corevla.synth.errors import SynthesisInputError
@@ -75,6 +77,60 @@ class SplatResult:
         return self.index >= 0
 
 
+@numba.njit(cache=True, nogil=True)
+def _splat_kernel(u, v, zbits, side, h, w):  # pragma: no cover - compiled
+    """Per-pixel minimum of ``depth bits << 32 | point << 4 | footprint cell`` over every
+    point's footprint (cell = row offset * side + column offset)."""
+    buf = np.full(h * w, np.uint64(0xFFFFFFFFFFFFFFFF), np.uint64)
+    half = np.float32(0.5)
+    for j in range(len(u)):
+        s = np.int64(side[j])
+        base = (np.uint64(zbits[j]) << np.uint64(32)) | (np.uint64(j) << np.uint64(4))
+        centre = np.float32((s - 1) / 2.0)
+        for a in range(s):
+            r = np.int64(np.floor(v[j] + (np.float32(a) - centre) + half))
+            if r < 0 or r >= h:
+                continue
+            for b in range(s):
+                c = np.int64(np.floor(u[j] + (np.float32(b) - centre) + half))
+                if c < 0 or c >= w:
+                    continue
+                key = base | np.uint64(a * s + b)
+                p = r * w + c
+                if key < buf[p]:
+                    buf[p] = key
+    return buf
+
+
+def _splat_keys_numpy(u, v, z, side, h, w) -> np.ndarray:
+    """The numpy reference of :func:`_splat_kernel` (``np.minimum.at``)."""
+    zbits = z.view(np.uint32).astype(np.uint64) << np.uint64(32)
+    pix_parts, key_parts = [], []
+    for s_ in np.unique(side):
+        s_ = int(s_)
+        sel = np.flatnonzero(side == s_)
+        if s_ == 1:
+            c = np.floor(u[sel] + 0.5).astype(np.int64)
+            r = np.floor(v[sel] + 0.5).astype(np.int64)
+            ok = (c >= 0) & (c < w) & (r >= 0) & (r < h)
+            pix_parts.append((r * w + c)[ok])
+            key_parts.append(zbits[sel[ok]] | (sel[ok].astype(np.uint64) << np.uint64(4)))
+            continue
+        off = np.arange(s_, dtype=np.float32) - (s_ - 1) / 2.0
+        c = np.floor(u[sel, None] + off[None, :] + 0.5).astype(np.int64)  # [n, s]
+        r = np.floor(v[sel, None] + off[None, :] + 0.5).astype(np.int64)
+        cc = np.broadcast_to(c[:, None, :], (len(sel), s_, s_)).reshape(len(sel), -1)
+        rr = np.broadcast_to(r[:, :, None], (len(sel), s_, s_)).reshape(len(sel), -1)
+        ok = (cc >= 0) & (cc < w) & (rr >= 0) & (rr < h)
+        cell = np.arange(s_ * s_, dtype=np.uint64)
+        key = zbits[sel, None] | (sel.astype(np.uint64)[:, None] << np.uint64(4)) | cell[None, :]
+        pix_parts.append((rr * w + cc)[ok])
+        key_parts.append(key[ok])
+    buf = np.full(h * w, EMPTY_KEY, dtype=np.uint64)
+    np.minimum.at(buf, np.concatenate(pix_parts), np.concatenate(key_parts))
+    return buf
+
+
 def splat_points(
     points_cam: np.ndarray,
     colors: np.ndarray,
@@ -85,13 +141,15 @@ def splat_points(
     near: float = 1e-3,
     max_footprint: int = MAX_FOOTPRINT,
     slack: float = 0.5,
+    compiled: bool = True,
 ) -> SplatResult:
     """Z-buffer splat of points already in the OpenCV camera frame.
 
     ``point_size`` is each point's metric extent (a voxel edge or sample footprint); a point
     whose projected extent exceeds ``1 + slack`` pixels covers a square footprint of
     ``ceil(extent - slack)`` pixels per side (at most ``max_footprint``) so close-up
-    surfaces stay hole-free; smaller gaps are left to :func:`fill_gaps`.
+    surfaces stay hole-free; smaller gaps are left to :func:`fill_gaps`. ``compiled=False``
+    runs the numpy reference (same bytes).
     """
     pts = np.asarray(points_cam, dtype=np.float32)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -113,42 +171,15 @@ def splat_points(
     inv_z = np.float32(1.0) / z
     u = fx * pts[src, 0] * inv_z + cx
     v = fy * pts[src, 1] * inv_z + cy
-    # key = depth bits << 32 | (point << 4 | footprint cell): ties -> lower point index
-    zbits = z.view(np.uint32).astype(np.uint64) << np.uint64(32)
     size = np.asarray(point_size, dtype=np.float32)
     if np.any(size > 0):
         ext = (size if size.ndim == 0 else size[src]) * max(fx, fy) * inv_z
         side = np.clip(np.ceil(ext - slack), 1, max_footprint).astype(np.int8)
-        sides = np.unique(side)
     else:
-        side, sides = None, np.array([1])
-    pix_parts, key_parts = [], []
-    for s_ in sides:
-        s_ = int(s_)
-        sel = np.arange(len(src)) if side is None else np.flatnonzero(side == s_)
-        if s_ == 1:
-            c = np.floor(u[sel] + 0.5).astype(np.int64)
-            r = np.floor(v[sel] + 0.5).astype(np.int64)
-            ok = (c >= 0) & (c < w) & (r >= 0) & (r < h)
-            pix_parts.append((r * w + c)[ok])
-            key_parts.append(zbits[sel[ok]] | (sel[ok].astype(np.uint64) << np.uint64(4)))
-            continue
-        off = np.arange(s_, dtype=np.float32) - (s_ - 1) / 2.0
-        c = np.floor(u[sel, None] + off[None, :] + 0.5).astype(np.int64)  # [n, s]
-        r = np.floor(v[sel, None] + off[None, :] + 0.5).astype(np.int64)
-        cc = np.broadcast_to(c[:, None, :], (len(sel), s_, s_)).reshape(len(sel), -1)
-        rr = np.broadcast_to(r[:, :, None], (len(sel), s_, s_)).reshape(len(sel), -1)
-        ok = (cc >= 0) & (cc < w) & (rr >= 0) & (rr < h)
-        cell = np.arange(s_ * s_, dtype=np.uint64)
-        key = zbits[sel, None] | (sel.astype(np.uint64)[:, None] << np.uint64(4)) | cell[None, :]
-        pix_parts.append((rr * w + cc)[ok])
-        key_parts.append(key[ok])
-    pix = np.concatenate(pix_parts) if len(pix_parts) > 1 else pix_parts[0]
-    key = np.concatenate(key_parts) if len(key_parts) > 1 else key_parts[0]
+        side = np.ones(len(src), np.int8)
     if len(src) >= 2**28:
         raise SynthesisInputError(f"too many points to splat at once ({len(src)}); split the point set")
-    buf = np.full(h * w, EMPTY_KEY, dtype=np.uint64)
-    np.minimum.at(buf, pix, key)
+    buf = _splat_kernel(u, v, z.view(np.uint32), side, h, w) if compiled else _splat_keys_numpy(u, v, z, side, h, w)
     hit = np.flatnonzero(buf != EMPTY_KEY)
     local = ((buf[hit] & np.uint64(0xFFFFFFFF)) >> np.uint64(4)).astype(np.int64)
     point_index = src[local]
@@ -173,11 +204,63 @@ def project_points(
     return splat_points(world_to_camera(points_world, cam2world), colors, intrinsic, height, width, point_size)
 
 
-def fill_gaps(layer: SplatResult, min_neighbours: int = 5, passes: int = 1) -> SplatResult:
+@numba.njit(cache=True, nogil=True)
+def _fill_gaps_pass(rgb, depth, index, min_neighbours):  # pragma: no cover - compiled
+    """One pass of :func:`fill_gaps` in place (decisions from the pass's starting state);
+    returns the number of pixels filled."""
+    h, w = depth.shape
+    filled = index >= 0
+    src_r = np.full(h * w, -1, np.int64)
+    src_c = np.zeros(h * w, np.int64)
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            if filled[r, c]:
+                continue
+            count = 0
+            best = np.float32(np.inf)
+            br, bc = -1, -1
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    if dy == 0 and dx == 0:
+                        continue
+                    rr, cc = r + dy, c + dx
+                    if rr < 0 or rr >= h or cc < 0 or cc >= w or not filled[rr, cc] or not depth[rr, cc] < np.inf:
+                        continue
+                    count += 1
+                    if depth[rr, cc] < best:
+                        best, br, bc = depth[rr, cc], rr, cc
+            if count >= min_neighbours and br >= 0:
+                src_r[n], src_c[n] = r * w + c, br * w + bc
+                n += 1
+    for i in range(n):
+        p, q = src_r[i], src_c[i]
+        r, c, rr, cc = p // w, p % w, q // w, q % w
+        rgb[r, c] = rgb[rr, cc]
+        depth[r, c] = depth[rr, cc]
+        index[r, c] = index[rr, cc]
+    return n
+
+
+def fill_gaps(layer: SplatResult, min_neighbours: int = 5, passes: int = 1, compiled: bool = True) -> SplatResult:
     """Close sub-pixel gaps of a 1-pixel splat: an empty pixel with at least
     ``min_neighbours`` filled 8-neighbours takes the colour and depth of its nearest one
     (first in raster order on ties), deterministically. With the default of 5, pixels
-    outside a straight silhouette edge (3 filled neighbours) stay empty."""
+    outside a straight silhouette edge (3 filled neighbours) stay empty. ``compiled=False``
+    runs the numpy reference (same bytes)."""
+    if not compiled:
+        return _fill_gaps_numpy(layer, min_neighbours, passes)
+    rgb = np.ascontiguousarray(layer.rgb).copy()
+    depth = np.ascontiguousarray(layer.depth, np.float32).copy()
+    index = np.ascontiguousarray(layer.index, np.int64).copy()
+    for _ in range(passes):
+        if _fill_gaps_pass(rgb, depth, index, int(min_neighbours)) == 0:
+            break
+    return SplatResult(rgb, depth, index)
+
+
+def _fill_gaps_numpy(layer: SplatResult, min_neighbours: int = 5, passes: int = 1) -> SplatResult:
+    """The numpy reference of :func:`fill_gaps`."""
     h, w = layer.depth.shape
     rgb, depth, index = layer.rgb.copy(), layer.depth.copy(), layer.index.copy()
     shifts = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
