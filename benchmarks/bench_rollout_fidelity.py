@@ -228,7 +228,7 @@ def format_summary(s: dict, policy_name: str) -> str:
 
 
 def run(out: Path, policy_name: str, anchors: int, seed_start: int = 0, stop_after: int | None = None,
-        paired: bool = True, fresh: bool = False, quiet: bool = False) -> dict:
+        paired: bool = True, fresh: bool = False, quiet: bool = False, max_hole_fraction: float | None = None) -> dict:
     import cv2
     import torch
     from tqdm import tqdm
@@ -274,6 +274,8 @@ def run(out: Path, policy_name: str, anchors: int, seed_start: int = 0, stop_aft
                 sf._append(a_path, dict(sf.anchor_info(a), valid=False, policy=meta.name,
                                         reason=f"anchor in contact: TCP {dist * 100:.1f} cm from {near} (< d_prox)"))
                 continue
+            if max_hole_fraction is not None:
+                a.synth.max_hole_fraction = max_hole_fraction
             try:
                 rec = run_anchor(a, env, policy, config, paired)
             finally:
@@ -290,7 +292,8 @@ def run(out: Path, policy_name: str, anchors: int, seed_start: int = 0, stop_aft
     records = sf._read_jsonl(a_path)
     s = summarize(records)
     s.update(policy=meta.name, complete=s["anchors"] >= anchors, invalid=[r for r in records if not r["valid"]],
-             config=config.to_dict() | {"rollout_wall_s": "inf"}, date=str(date.today()),
+             config=config.to_dict() | {"rollout_wall_s": "inf"},
+             max_hole_fraction=max_hole_fraction, date=str(date.today()),
              machine=f"{platform.node()} {platform.machine()} {os.cpu_count()} cores")
     (out / "summary.json").write_text(json.dumps(s, indent=1))
     return s
@@ -305,12 +308,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stop-after", type=int, default=None, help="stop after this many new anchors (chunked runs)")
     ap.add_argument("--no-paired", action="store_true", help="skip the same-noise synthesized rollout")
     ap.add_argument("--fresh", action="store_true", help="discard earlier results in --out")
+    ap.add_argument("--max-hole-fraction", type=float, default=None,
+                    help="the synthesizer's SynthesisError threshold on unobserved area (default: its own, 0.5); "
+                         "a diagnostic: how rollouts fare when more inpainting is allowed")
     args = ap.parse_args(argv)
     if args.out.exists() and not args.out.is_dir():
         ap.error(f"--out {args.out} exists and is not a folder")
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores", flush=True)
     t0 = time.perf_counter()
-    s = run(args.out, args.policy, args.anchors, args.seed_start, args.stop_after, not args.no_paired, args.fresh)
+    s = run(args.out, args.policy, args.anchors, args.seed_start, args.stop_after, not args.no_paired, args.fresh,
+            max_hole_fraction=args.max_hole_fraction)
     if "untrained" in s["policy"]:
         print("NOTE: untrained policy (random weights): a smoke test of the pipeline, not a fidelity figure")
     print(format_summary(s, s["policy"]))

@@ -97,6 +97,9 @@ def test_displaced_object_silhouette_matches_ground_truth(toy, arm_model):
         lay, who = render_objects(stores.object_stores, p1, ["cube"], kx, cx, res, res)
         iou = (lay.mask & truth).sum() / (lay.mask | truth).sum()
         assert iou > 0.75, (x, y, yaw, iou)
+    # every voxel culled as facing away (seen in the bench at an imagined pose): an empty layer, not an IndexError
+    lay, who = render_objects(stores.object_stores, poses, ["cube"], kx, cx, res, res, backface_cos=1.01)
+    assert not lay.mask.any() and (who == -1).all() and who.shape == (res, res)
 
 
 def test_same_state_synthesizes_the_same_bytes(synth, toy, arm_model):

@@ -50,7 +50,7 @@ def render_objects(
         cols.append(c)
         sizes.append(np.maximum(sz, np.float32(st.voxel_size)))
         owner.append(np.full(len(pw), i, np.int64))
-    if not pts:
+    if not pts or not sum(len(p) for p in pts):  # no store, or every voxel faces away
         empty = splat_points(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), intrinsic, height, width)
         return empty, np.full((height, width), -1, np.int64)
     own = np.concatenate(owner)
