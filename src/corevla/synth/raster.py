@@ -4,13 +4,15 @@
 tests the pixel centres of its bounding box with float32 edge functions and writes a
 pixel when its perspective-correct depth is strictly nearer, so ties in depth go to the
 lower triangle index and the same input always gives the same bytes.
-:func:`rasterize_numpy` is the vectorised numpy reference it replaced (about ten times
-slower on the arm's 18k faces; kept for the agreement test). In the reference, small triangles are binned by the power-of-two size of their pixel bounding box and each
-bin tests all its candidate pixel centres at once with edge functions; large ones are
-walked row by row over their exact spans. Depth is interpolated
-perspective-correctly, and the nearest fragment per pixel wins through the same
+
+:func:`rasterize_numpy` is the vectorised numpy reference it replaced (several times
+slower on the arm's 18k faces; kept for the agreement test). There, small triangles are
+binned by the power-of-two size of their pixel bounding box and each bin tests all its
+candidate pixel centres at once with edge functions; large ones are walked row by row
+over their exact spans; the nearest fragment per pixel wins through the same
 ``depth bits << 32 | index`` key as :mod:`corevla.synth.splat` (ties: lower fragment
-index). Pixel centres follow OpenCV (pixel (r, c) at (u, v) = (c, r)).
+index). Both interpolate depth perspective-correctly. Pixel centres follow OpenCV
+(pixel (r, c) at (u, v) = (c, r)).
 """
 
 from __future__ import annotations
