@@ -24,6 +24,7 @@ from corevla.detect import (
     load_bank,
     plot_scores,
     plot_tradeoff,
+    replace_tasks,
     run_episode,
     sweep_quantiles,
     with_quantile,
@@ -356,6 +357,25 @@ def test_save_load_roundtrip(world, tmp_path):
             h = episode(rng, params[k], 1)[0]
             assert a.score(h, k) == b.score(h, k)
             assert a.threshold(k, 17) == b.threshold(k, 17)
+
+
+def test_replace_tasks_swaps_one_task_and_repools_the_band(world, tmp_path):
+    from corevla.detect.band import conformal_constant
+
+    params, _, seeds, bank = world
+    rng = np.random.default_rng(77)
+    more = {"pull": [episode(rng, params["pull"], int(rng.integers(20, 40))) for _ in range(80)]}
+    other = fit_bank(more, POLICY, D, K, seeds_by_task={"pull": list(range(80))}, progress=False)
+    merged = replace_tasks(bank, other)
+    assert merged.tasks["push"] is bank.tasks["push"] and merged.tasks["pull"] is other.tasks["pull"]
+    assert len(merged.tasks["pull"].cal_seeds) == 24 and merged.tasks["pull"].tau != bank.tasks["pull"].tau
+    devs = np.concatenate([merged.tasks[k].band_deviations for k in ("push", "pull")])
+    assert merged.conformal.available and merged.conformal.c == conformal_constant(devs, bank.conformal.alpha)
+    assert merged.conformal.n_episodes == 15 + 24 and merged.extra["replaced_tasks"] == ["pull"]
+    loaded = load_bank(merged.save(tmp_path / "merged.npz"), policy_name=POLICY)
+    assert loaded.metadata() == merged.metadata()
+    with pytest.raises(BankMismatchError, match="policy"):
+        replace_tasks(bank, dataclasses.replace(other, policy_name="other@1"))
 
 
 def test_identity_mismatch_is_a_clear_error(world, tmp_path):

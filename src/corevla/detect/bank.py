@@ -9,6 +9,7 @@ a JSON metadata blob, no pickle); see docs/detection.md for the format.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import warnings
@@ -392,6 +393,30 @@ def fit_bank(
         config=config.to_dict(), config_digest=config.digest(), tasks=tasks, conformal=info,
         seeds_given=seeds_by_task is not None, extra=dict(extra or {}),
     )
+
+
+def replace_tasks(bank: Bank, other: Bank) -> Bank:
+    """``bank`` with the tasks of ``other`` (same policy, latent width, K and config)
+    replacing or adding its own; the pooled conformal constant is recomputed over every
+    task's calibration deviations. For recalibrating one task with more successes (for
+    instance stack, whose successes a capped calibration run kept few of) without
+    rolling the others out again."""
+    bank.check_compatible(other.policy_name, other.latent_dim, other.samples)
+    if other.config_digest != bank.config_digest:
+        raise BankMismatchError(f"config digest {other.config_digest} != {bank.config_digest}: the two banks were "
+                                "made with different configs; recalibrate one of them")
+    tasks = dict(bank.tasks) | dict(other.tasks)
+    alpha = bank.conformal.alpha
+    n_cal = sum(len(t.cal_lengths) for t in tasks.values())
+    if any(t.band_deviations is None for t in tasks.values()):
+        info = ConformalInfo(False, alpha, None, n_cal, "a task has no conformal band")
+    else:
+        c = conformal_constant(np.concatenate([t.band_deviations for t in tasks.values()]), alpha)
+        reason = None if c is not None else (f"{n_cal} calibration episodes pooled over tasks; alpha={alpha} needs >= "
+                                             f"{min_conformal_episodes(alpha)}")
+        info = ConformalInfo(c is not None, alpha, c, n_cal, reason)
+    extra = dict(bank.extra, replaced_tasks=sorted(other.tasks), replaced_from=dict(other.extra))
+    return dataclasses.replace(bank, tasks=tasks, conformal=info, extra=extra)
 
 
 def _fit_conformal(tasks, fit_episodes, cal_episodes, ridge, alpha, progress):
