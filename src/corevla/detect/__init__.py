@@ -36,6 +36,6 @@ __all__ = [
     "Band", "Bank", "BankMismatchError", "ConformalInfo", "Detector", "EpisodeTrace",
     "LabelledEpisode", "QueryRecord", "TaskBank", "TaskModel", "TaskScorer", "TriggerEvent",
     "TriggerRule", "auroc", "compare_thresholds", "fit_bank", "fit_task_model",
-    "format_comparison", "load_bank", "plot_scores", "plot_tradeoff", "pool_latent", "replace_tasks", "run_episode",
-    "summarize", "sweep_quantiles", "with_quantile",
+    "format_comparison", "load_bank", "plot_scores", "plot_tradeoff", "pool_latent", "replace_tasks",
+    "run_episode", "summarize", "sweep_quantiles", "with_quantile",
 ]
