@@ -406,36 +406,34 @@ def replace_tasks(bank: Bank, other: Bank) -> Bank:
         raise BankMismatchError(f"config digest {other.config_digest} != {bank.config_digest}: the two banks were "
                                 "made with different configs; recalibrate one of them")
     tasks = dict(bank.tasks) | dict(other.tasks)
-    alpha = bank.conformal.alpha
-    n_cal = sum(len(t.cal_lengths) for t in tasks.values())
+    alpha, n_cal = bank.conformal.alpha, sum(len(t.cal_lengths) for t in tasks.values())
     if any(t.band_deviations is None for t in tasks.values()):
         info = ConformalInfo(False, alpha, None, n_cal, "a task has no conformal band")
     else:
-        c = conformal_constant(np.concatenate([t.band_deviations for t in tasks.values()]), alpha)
-        reason = None if c is not None else (f"{n_cal} calibration episodes pooled over tasks; alpha={alpha} needs >= "
-                                             f"{min_conformal_episodes(alpha)}")
-        info = ConformalInfo(c is not None, alpha, c, n_cal, reason)
+        info = _pooled_conformal(tasks, alpha, n_cal)
     extra = dict(bank.extra, replaced_tasks=sorted(other.tasks), replaced_from=dict(other.extra))
     return dataclasses.replace(bank, tasks=tasks, conformal=info, extra=extra)
 
 
+def _pooled_conformal(tasks: dict[str, TaskBank], alpha: float, n_cal: int) -> ConformalInfo:
+    """The split-conformal constant c pooled over every task's calibration deviations."""
+    c = conformal_constant(np.concatenate([tb.band_deviations for tb in tasks.values()]), alpha)
+    if c is None:
+        reason = f"{n_cal} calibration episodes pooled over tasks; alpha={alpha} needs >= {min_conformal_episodes(alpha)}"
+        return ConformalInfo(False, alpha, None, n_cal, reason)
+    return ConformalInfo(True, alpha, c, n_cal, None)
+
+
 def _fit_conformal(tasks, fit_episodes, cal_episodes, ridge, alpha, progress):
     """Band shape per task from cross-fitted fit curves; pooled split-conformal c."""
-    from dataclasses import replace
-
     n_cal = sum(len(v) for v in cal_episodes.values())
-    need = min_conformal_episodes(alpha)
     out = {}
     try:
         for k, tb in tqdm(tasks.items(), desc="conformal band", unit="task", disable=not progress):
             band = estimate_band(crossfit_curves(fit_episodes[k], ridge))
             scorer = TaskScorer(tb.model)
             devs = np.array([band.deviation(scorer.score_many(e)) for e in cal_episodes[k]])
-            out[k] = replace(tb, band=band, band_deviations=devs)
+            out[k] = dataclasses.replace(tb, band=band, band_deviations=devs)
     except ValueError as e:
         return tasks, ConformalInfo(False, alpha, None, n_cal, f"band could not be fitted: {e}")
-    c = conformal_constant(np.concatenate([tb.band_deviations for tb in out.values()]), alpha)
-    if c is None:
-        reason = (f"{n_cal} calibration episodes pooled over tasks; alpha={alpha} needs >= {need}")
-        return out, ConformalInfo(False, alpha, None, n_cal, reason)
-    return out, ConformalInfo(True, alpha, c, n_cal, None)
+    return out, _pooled_conformal(out, alpha, n_cal)

@@ -50,7 +50,7 @@ def render_objects(
         cols.append(c)
         sizes.append(np.maximum(sz, np.float32(st.voxel_size)))
         owner.append(np.full(len(pw), i, np.int64))
-    if not pts or not sum(len(p) for p in pts):  # no store, or every voxel faces away
+    if not pts:
         empty = splat_points(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), intrinsic, height, width)
         return empty, np.full((height, width), -1, np.int64)
     own = np.concatenate(owner)
@@ -64,5 +64,7 @@ def render_objects(
             point_size=np.concatenate(sizes),
         )
     )
-    who = np.where(layer.index >= 0, own[np.maximum(layer.index, 0)], -1)
+    who = np.full(layer.index.shape, -1, np.int64)
+    hit = layer.index >= 0
+    who[hit] = own[layer.index[hit]]  # (no hit at all when every voxel was culled)
     return layer, who
