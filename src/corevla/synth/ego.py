@@ -65,9 +65,7 @@ class AnchorLayer:
         w = depth.shape[1]
         d = depth.reshape(-1)
         flat = np.flatnonzero(np.isfinite(d))
-        r, c = np.divmod(flat, w)
-        z = d[flat]
-        pts = np.stack([(c - intrinsic[0, 2]) / intrinsic[0, 0] * z, (r - intrinsic[1, 2]) / intrinsic[1, 1] * z, z], 1)
+        pts = pixel_rays(intrinsic, np.eye(4), flat, w) * d[flat][:, None]  # this camera's frame
         rel = self.world2cam @ cam2world  # this camera's frame -> the anchor camera's frame
         cam = pts.astype(np.float32) @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
         za = cam[:, 2]
