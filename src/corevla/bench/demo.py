@@ -38,7 +38,7 @@ def demo_policy(policy: str = "minivla", bank: str | Path | None = None) -> tupl
     if (STAND_IN / WEIGHTS_FILE).is_file() and bank_file is not None:
         return (str(STAND_IN), STAND_IN_KEY, bank_file,
                 f"The bundled weights do not ship yet (issue 3); this runs the stand-in {STAND_IN_KEY}, the best "
-                "committed checkpoint (No-Switch 83 %: pick, place, pull and push 98-100 %, stack 20 %), with its "
+                "committed checkpoint (No-Switch 81 %: pick, place, pull and push 96-98 %, stack 18 %), with its "
                 "detection bank.")
     return policy, policy, None, ""
 
