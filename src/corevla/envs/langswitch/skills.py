@@ -1,6 +1,8 @@
 """Success predicates of the five LangSwitch skills, on a plain numpy scene view.
 
-Goals (the paper leaves them open; these make its conflict pairs real conflicts):
+Goals (the paper reads success as ManiSkill's predicate of each task; only stack has a
+ManiSkill counterpart here, StackPyramid-v1, whose test is looser than ours: see
+docs/langswitch.md; the others are chosen so that the conflict pairs are real conflicts):
 - pick:  the cube rests on the named target marker (centre within 3 cm), released.
 - place: the cube lies inside the named bin, released. Bins are on the robot side.
 - push:  the cube moved >= 8 cm *away from the robot* (+x) from its initial position,
