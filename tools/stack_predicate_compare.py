@@ -23,6 +23,8 @@ import sys
 from multiprocessing import Pool
 from pathlib import Path
 
+from tqdm import tqdm
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from diagnose_stack import maniskill_pyramid as maniskill_pyramid_pose  # noqa: E402
@@ -73,15 +75,20 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
-    lo, hi = (int(x) for x in a.seeds.split("-"))
+    try:
+        lo, hi = (int(x) for x in a.seeds.split("-"))
+    except ValueError:
+        ap.error(f"--seeds must be FIRST-LAST, e.g. 1000-1049, got {a.seeds!r}")
+    if hi < lo or a.samples < 1 or a.workers < 1:
+        ap.error("--seeds needs FIRST <= LAST, and --samples and --workers must be positive")
     jobs = [(a.policy, s, a.samples) for s in range(lo, hi + 1)]
     recs = []
     with Pool(a.workers) as pool, open(a.out, "w") as f:
-        for i, r in enumerate(pool.imap_unordered(_episode, jobs)):
+        for r in tqdm(pool.imap_unordered(_episode, jobs), total=len(jobs), unit="episode"):
             recs.append(r)
             f.write(json.dumps(r) + "\n")
             f.flush()
-            print(f"{i + 1}/{len(jobs)} seed {r['seed']}: {r['first_success_step']}", flush=True)
+            tqdm.write(f"seed {r['seed']}: {r['first_success_step']}")
     n = len(recs)
     for k in ("langswitch", "maniskill"):
         hits = sorted(r["seed"] for r in recs if r["first_success_step"][k] is not None)

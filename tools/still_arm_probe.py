@@ -21,6 +21,7 @@ from collections import defaultdict
 from multiprocessing import Pool
 
 import numpy as np
+from tqdm import tqdm
 
 TOLERANCES = (0.005, 0.01, 0.02, 0.05)  # rad, per joint (and the gripper joint)
 _W: dict = {}
@@ -68,10 +69,9 @@ def run(out: str, policy: str) -> None:
             for s in range(2000, 2004)]
     jobs += [(policy, k, None, s) for k in ("pick", "place", "push", "pull", "stack") for s in range(1000, 1008)]
     with Pool(2) as pool, open(out, "w") as f:
-        for i, r in enumerate(pool.imap_unordered(_episode, jobs)):
+        for r in tqdm(pool.imap_unordered(_episode, jobs), total=len(jobs), unit="episode"):
             f.write(json.dumps(r) + "\n")
             f.flush()
-            print(f"{i + 1}/{len(jobs)} {r['task']} {r['timing']} {r['seed']} success={r['success']}", flush=True)
 
 
 def stats(path: str) -> None:
