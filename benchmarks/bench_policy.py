@@ -3,6 +3,9 @@
 One query with K=1 and with K=8 samples, two 128x128 images; prints the median wall and
 CPU (thread) times and their ratios, and the load average: on a shared machine wall
 times include waiting for a core, the CPU times do not. Targets: K=1 <= 50 ms and K=8 <= 1.5 x K=1.
+The settings alternate in blocks of 4 timed queries (after one untimed query each), and
+the median of the blocks' ratios is printed beside the ratio of the medians: a machine
+whose speed drifts moves both settings of a block alike.
 
     .venv/bin/python benchmarks/bench_policy.py [--ckpt CKPT] [--repeats 30] [--bank BANK] [--euler-steps S ...]
 
@@ -74,30 +77,28 @@ def time_policy(args, euler_steps: int | None) -> None:
         if detect:
             detector.update(out.latent, task)
 
-    def time_query(k: int, detect: bool = False) -> tuple[list[float], list[float]]:
-        for _ in range(3):
-            query(k, 0, detect)
-        wall, cpu = [], []
-        for i in range(args.repeats):
-            t, c = time.perf_counter(), time.thread_time()
-            query(k, i, detect)
-            wall.append((time.perf_counter() - t) * 1000)
-            cpu.append((time.thread_time() - c) * 1000)
-        return wall, cpu
+    def time_one(k: int, i: int, detect: bool = False) -> tuple[float, float]:
+        t, c = time.perf_counter(), time.thread_time()
+        query(k, i, detect)
+        return (time.perf_counter() - t) * 1000, (time.thread_time() - c) * 1000
 
-    # Interleave to share any background-load drift between the two settings.
+    # Alternate the settings in short blocks, so that the machine's speed drift (a shared
+    # VM's can be +-30 % over minutes) falls on both alike; the first query of a block only
+    # warms the caches for its setting. 3 x repeats timed queries per setting.
     w1, w8, c1, c8, wd, cd = [], [], [], [], [], []
-    for _ in range(3):
-        wall, cpu = time_query(1)
-        w1 += wall
-        c1 += cpu
-        wall, cpu = time_query(8)
-        w8 += wall
-        c8 += cpu
-        if detector is not None:
-            wall, cpu = time_query(8, detect=True)
-            wd += wall
-            cd += cpu
+    block_ratios = []
+    settings = [(1, False, w1, c1), (8, False, w8, c8)] + ([(8, True, wd, cd)] if detector is not None else [])
+    per_block = 4
+    for blk in range(-(-3 * args.repeats // per_block)):
+        block_cpu = {}
+        for k, detect, wall, cpu in settings:
+            query(k, 0, detect)
+            for j in range(per_block):
+                a, b = time_one(k, blk * per_block + j, detect)
+                wall.append(a)
+                cpu.append(b)
+            block_cpu[(k, detect)] = statistics.median(cpu[-per_block:])
+        block_ratios.append(block_cpu[(8, False)] / block_cpu[(1, False)])
     med = statistics.median
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"policy {meta.name}  images {len(meta.image_keys)}x{h}x{w}  H={meta.chunk_length}  "
@@ -105,7 +106,9 @@ def time_policy(args, euler_steps: int | None) -> None:
           f"load average {load:.2f} on {os.cpu_count()} cores")
     print(f"K=1: median {med(w1):.1f} ms wall (p90 {np.percentile(w1, 90):.1f}), {med(c1):.1f} ms CPU   target <= 50 ms")
     print(f"K=8: median {med(w8):.1f} ms wall (p90 {np.percentile(w8, 90):.1f}), {med(c8):.1f} ms CPU")
-    print(f"ratio K=8 / K=1: {med(w8) / med(w1):.2f} wall, {med(c8) / med(c1):.2f} CPU   target <= 1.5")
+    print(f"ratio K=8 / K=1: {med(w8) / med(w1):.2f} wall, {med(c8) / med(c1):.2f} CPU "
+          f"(median over the {len(block_ratios)} blocks of each block's CPU ratio: {med(block_ratios):.2f})"
+          f"   target <= 1.5")
     if detector is not None:
         # the update alone, timed over many calls (the difference of two ~50 ms medians is noise)
         lat = policy.infer(obs, prompt, samples=8, noise=0).latent

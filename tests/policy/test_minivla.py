@@ -807,3 +807,18 @@ def test_expert_attention_benchmark_rewrites_agree_with_the_fused_kernel(capsys,
     out = capsys.readouterr().out
     for name in ("fused_repeated", "fused_masked", "matmul_masked", "split_prefix_chunk"):
         assert f"  {name}" in out and " us " in out.split(name)[1].splitlines()[0]
+
+
+def test_policy_speed_benchmark_prints_both_ratios(capsys, load_benchmark):
+    """benchmarks/bench_policy.py on the untrained network: K=1 and K=8 timed in alternating
+    blocks, the ratio of the medians and the median of the blocks' ratios printed."""
+    mod = load_benchmark("bench_policy")
+    threads = torch.get_num_threads()
+    try:
+        mod.main(["--repeats", "2"])
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    ratio = out.split("ratio K=8 / K=1: ")[1].splitlines()[0]
+    assert "over the 2 blocks" in ratio  # 3 x 2 timed queries per setting, 4 per block
+    assert float(ratio.split()[0]) > 1.0  # eight samples cost more than one
