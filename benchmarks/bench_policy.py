@@ -84,7 +84,7 @@ def time_policy(args, euler_steps: int | None) -> None:
 
     # Alternate the settings in short blocks, so that the machine's speed drift (a shared
     # VM's can be +-30 % over minutes) falls on both alike; the first query of a block only
-    # warms the caches for its setting. 3 x repeats timed queries per setting.
+    # warms the caches for its setting. At least 3 x repeats timed queries per setting.
     w1, w8, c1, c8, wd, cd = [], [], [], [], [], []
     block_ratios = []
     settings = [(1, False, w1, c1), (8, False, w8, c8)] + ([(8, True, wd, cd)] if detector is not None else [])
