@@ -1,10 +1,11 @@
 """Replace tasks of a detection bank with those of another bank of the same policy (issue 5).
 
 For recalibrating one task with more successes without rolling out the others again,
-e.g. stack, of which a calibration capped at 80 tries per task kept 14 successes:
+e.g. stack, of which a calibration capped at 80 tries per task kept 14 successes (how the
+stand-in's current ``bank.npz`` was made from ``bank_s35.npz``, docs/detection.md):
 
     .venv/bin/corevla calibrate --policy CKPT --skills stack --episodes-per-task 50 --workers 2 --out STACK.npz
-    .venv/bin/python tools/replace_bank_tasks.py CKPT/bank.npz STACK.npz --out CKPT/bank_stack50.npz
+    .venv/bin/python tools/replace_bank_tasks.py CKPT/bank_s35.npz STACK.npz --out CKPT/bank.npz
 
 The pooled conformal constant is recomputed over all tasks (``corevla.detect.replace_tasks``).
 """
