@@ -277,6 +277,27 @@ def test_rule_task_change_restarts_runs_and_reset_clears_refractory():
     assert [rule.step(2.0, 1.0, "a") for _ in range(3)][-1][0] == "consec"
 
 
+def test_a_forced_query_triggers_as_oracle_and_starts_the_refractory_period(world):
+    params, _, _, bank = world
+    inside = episode(np.random.default_rng(9), params["push"], 20)  # in distribution: no trigger of its own
+    far = inside + 10 * bank.tasks["push"].model.sigma
+    det = Detector(bank)
+    assert [det.update(x, "push") for x in inside[:3]] == [None] * 3
+    ev = det.update(inside[3], "push", force=True)
+    assert ev.reason == "oracle" and ev.query_index == 3 and ev.score < ev.threshold and ev.run == (ev.score,)
+    assert det.history[-1].event is ev and det.rule.in_refractory
+    # far-OOD queries cannot fire during the 16 refractory queries that follow, as after any trigger
+    events = [det.update(x, "push") for x in far[4:20]]
+    assert events == [None] * 16
+    # a query that fires on its own keeps its own reason when also forced
+    det.reset()
+    assert [det.update(x, "push", force=(i == 2)) for i, x in enumerate(far[:3])][-1].reason == "consec"
+    # an unscored task (no bank) still takes the forced trigger, with NaN score and threshold
+    det = Detector(bank, unbanked="skip")
+    ev = det.update(far[0], "stack", force=True)
+    assert ev.reason == "oracle" and np.isnan(ev.score) and det.unscored == 1 and det.rule.in_refractory
+
+
 def test_detector_reset_and_history(world):
     params, _, _, bank = world
     det = Detector(bank)

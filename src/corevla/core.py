@@ -14,6 +14,8 @@ Variants for the paper's mechanism ablation (``variant``):
 - ``core-no-subset``: the counterfactual rejoin state, but every displaced object restored.
 - ``anchor-rollback``: realign to the anchor itself (objects and arm as at the anchor).
 - ``episode-reset``: realign to the episode's initial state.
+``oracle=True`` (``--method VARIANT+oracle``) adds a detection oracle for analysis: the first
+query under the switched instruction triggers, whatever s_t (reason "oracle").
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class RecoveryRecord:
     result: dict = field(default_factory=dict)
     frames: list[str] = field(default_factory=list)  # PNGs written with --save-frames
     trigger_query: int = -1  # detector query index t of the trigger
-    trigger_reason: str = ""  # "consec" or "plateau"
+    trigger_reason: str = ""  # "consec", "plateau" or "oracle" (core+oracle)
     trigger_threshold: float = 0.0  # tau_k(t) at the trigger
     score_trace: list[float | None] = field(default_factory=list)  # s_t of every query since the switch, up to the trigger
 
@@ -86,10 +88,13 @@ class CoReController:
     """Algorithm A1 as an evaluation controller (see ``bench/controllers.py``)."""
 
     def __init__(self, policy, bank: Bank, config: CoReConfig | None = None, variant: str = "core",
-                 action_std: np.ndarray | None = None, threshold: str = "quantile"):
+                 action_std: np.ndarray | None = None, threshold: str = "quantile", oracle: bool = False):
         if variant not in VARIANTS:
             raise ValueError(f"unknown CoRe variant {variant!r}; valid: {', '.join(VARIANTS)}")
         self.policy, self.config, self.variant = policy, config or CoReConfig(), variant
+        # detection oracle (ablation, not the paper's method): the first query under the
+        # switched instruction triggers; the detector still scores every query and may fire later
+        self.oracle = oracle
         bank.check_compatible(policy_name=policy.metadata.name, latent_dim=policy.metadata.latent_dim)
         # a skill without a bank (never completed, so nothing to calibrate on) goes unscored
         self.detector = Detector(bank, self.config, threshold=threshold, unbanked="skip")
@@ -186,7 +191,8 @@ class CoReController:
         held = emb.prims.holding()
         frame = TraceFrame(self.step, obs, out.actions[0], scene, emb.tcp(), self.prompt, held)
         self.trace.append(frame)
-        event = self.detector.update(out.latent, emb.task_of(self.prompt))
+        force = self.oracle and self.switch_query is not None and self.detector.t == self.switch_query
+        event = self.detector.update(out.latent, emb.task_of(self.prompt), force=force)
         if event is not None:
             if self.switched_from is None:
                 # no instruction change in this episode: the unchanged-instruction anchor

@@ -79,13 +79,17 @@ def test_methods_are_checked_before_the_manifest_and_conformal_is_a_suffix(tmp_p
     from corevla.bench.manifest import ManifestError
     from corevla.bench.tables import method_label
 
-    assert parse_method("bare") == ("bare", "quantile")
-    assert parse_method("core") == ("core", "quantile")
-    assert parse_method("core-no-subset+conformal") == ("core-no-subset", "conformal")
-    for bad in ("bare+conformal", "cor", "core+band", "+conformal"):
+    assert parse_method("bare") == ("bare", "quantile", False)
+    assert parse_method("core") == ("core", "quantile", False)
+    assert parse_method("core-no-subset+conformal") == ("core-no-subset", "conformal", False)
+    assert parse_method("core+oracle") == ("core", "quantile", True)
+    assert parse_method("core+oracle+conformal") == parse_method("core+conformal+oracle") == ("core", "conformal", True)
+    for bad in ("bare+conformal", "bare+oracle", "cor", "core+band", "+conformal", "core+oracle+oracle"):
         with pytest.raises(ValueError, match="unknown method"):
             parse_method(bad)
     assert method_label("core+conformal") == "CoRe (conformal)"
+    assert method_label("core+oracle") == "CoRe (oracle trigger)"
+    assert method_label("core+conformal+oracle") == "CoRe (conformal, oracle trigger)"
     with pytest.raises(ManifestError, match="unknown method 'coer'"):
         evaluate("expert", [EvalCell("pick", None)], 1, 0, tmp_path / "a", method="bare,coer", workers=1)
     with pytest.raises(ManifestError, match="expert runs bare only"):

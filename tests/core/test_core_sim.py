@@ -59,3 +59,41 @@ def test_core_loop_recovers_and_records_every_stage(tmp_path):
     assert rec["steps"] == spec.cap + rec["recovery_steps"]  # the cap counts policy steps only
     assert first["result"]["arm_ok"] in (True, False) and "interventions" in first["result"]
     assert len(core.trace) <= first["anchor_index"] + 1 + (rec["steps"] // pol.metadata.executed_steps)
+
+
+def test_oracle_trigger_recovers_at_the_first_query_after_the_switch():
+    """``core+oracle`` (detection ablation): a bank under which the policy's latents are in
+    distribution never fires by itself, yet the first query under l' starts a recovery."""
+    from corevla.bench.episode import run_episode
+    from corevla.config import CoReConfig
+    from corevla.core import CoReController
+    from corevla.detect import fit_bank
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.instructions import SKILLS
+    from corevla.envs.langswitch.pairs import make_spec
+    from corevla.policy.minivla.weights import load_untrained_policy
+
+    pol = load_untrained_policy(0)
+    d = pol.metadata.latent_dim
+    rng = np.random.default_rng(1)
+    eps = {k: [rng.normal(0.0, 100.0, (12, d)) for _ in range(8)] for k in SKILLS}  # wide: everything is inside
+    bank = fit_bank(eps, pol.metadata.name, d, 8, CoReConfig(), seeds_by_task={k: list(range(8)) for k in SKILLS},
+                    conformal=False, extra=dict(action_std=[0.5] * 7), progress=False)
+    env = LangSwitchEnv(camera_size=128)
+    m_a = dict(pick=132, push=60, pull=55, place=144, stack=310)
+    for oracle in (False, True):
+        core = CoReController(pol, bank, oracle=oracle)
+        for seed in range(10):
+            spec = dataclasses.replace(make_spec(seed, "pick-push", "shallow", m_a), cap=80)
+            rec = run_episode(env, core, spec, method="core+oracle" if oracle else "core")
+            if rec["valid"]:
+                break
+        assert rec["valid"] and rec["false_triggers"] == 0
+        if not oracle:
+            assert rec["n_recoveries"] == 0
+            continue
+        first = rec["recoveries"][0]
+        assert first["trigger_reason"] == "oracle" and first["trigger_query"] == core.switch_query
+        assert first["trigger_step"] == rec["first_trigger_step"] > spec.switch_tick
+        assert first["trigger_score"] < first["trigger_threshold"]  # the detector itself would not have fired
+    env.close()

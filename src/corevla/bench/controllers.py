@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -109,29 +109,43 @@ def default_bank(policy: str) -> Path | None:
 
 
 CONFORMAL_SUFFIX = "+conformal"  # a recovery method detecting with SAFE's functional band
+ORACLE_SUFFIX = "+oracle"  # detection ablation: the first query after the switch triggers
 
 
-def parse_method(method: str) -> tuple[str, str]:
+class MethodSpec(NamedTuple):
+    variant: str  # "bare" or a CoRe variant (corevla.core.VARIANTS)
+    threshold: str  # the detector's threshold kind: "quantile" or "conformal"
+    oracle: bool  # a trigger at the switch (detection oracle), besides the detector's own
+
+
+def parse_method(method: str) -> MethodSpec:
     """``bare``, a CoRe variant (core, core-no-subset, anchor-rollback, episode-reset), or a
-    variant with ``+conformal`` (its detector uses the conformal band instead of the fixed
-    0.95 quantile) -> (variant or "bare", threshold kind)."""
+    variant with suffixes, each at most once, in any order: ``+conformal`` (its detector
+    uses the conformal band instead of the fixed 0.95 quantile) and ``+oracle`` (a detection
+    oracle: the first query under the new instruction triggers a recovery; not the paper's
+    method, an ablation that shows what the stages after detection achieve)."""
     from corevla.core import VARIANTS
 
-    variant, threshold = method, "quantile"
-    if method.endswith(CONFORMAL_SUFFIX):
-        variant, threshold = method[: -len(CONFORMAL_SUFFIX)], "conformal"
-    if variant == "bare" and threshold == "quantile":
-        return variant, threshold
+    variant, flags = method, set()
+    while True:
+        suffix = next((x for x in (CONFORMAL_SUFFIX, ORACLE_SUFFIX) if variant.endswith(x) and x not in flags), None)
+        if suffix is None:
+            break
+        flags.add(suffix)
+        variant = variant[: -len(suffix)]
+    spec = MethodSpec(variant, "conformal" if CONFORMAL_SUFFIX in flags else "quantile", ORACLE_SUFFIX in flags)
+    if variant == "bare" and not flags:
+        return spec
     if variant not in VARIANTS:
         raise ValueError(f"unknown method {method!r}; valid: bare, {', '.join(VARIANTS)}, each variant "
-                         f"optionally with {CONFORMAL_SUFFIX} (e.g. core{CONFORMAL_SUFFIX})")
-    return variant, threshold
+                         f"optionally with {CONFORMAL_SUFFIX} and/or {ORACLE_SUFFIX} (e.g. core{CONFORMAL_SUFFIX})")
+    return spec
 
 
 def make_controller(policy: str, method: str = "bare", bank: str | None = None) -> Controller:
     """``expert`` or any name/path the policy registry loads (e.g. ``minivla``), run bare
     or wrapped by CoRe (``method`` = core, core-no-subset, anchor-rollback, episode-reset,
-    each optionally ``+conformal``, see :func:`parse_method`; these need the detection
+    each optionally ``+conformal`` and/or ``+oracle``, see :func:`parse_method`; these need the detection
     ``bank`` made by ``corevla calibrate``)."""
     if policy == "expert":
         if method != "bare":
@@ -139,7 +153,7 @@ def make_controller(policy: str, method: str = "bare", bank: str | None = None) 
         return ExpertController()
     from corevla.policy.registry import load_policy
 
-    variant, threshold = parse_method(method)
+    variant, threshold, oracle = parse_method(method)
     if variant == "bare":
         return PolicyController(load_policy(policy))
     from corevla.core import CoReController
@@ -148,4 +162,4 @@ def make_controller(policy: str, method: str = "bare", bank: str | None = None) 
     if bank is None:
         raise ValueError(f"method {method!r} needs a detection bank: make one with `corevla calibrate --policy {policy}`")
     pol = load_policy(policy)
-    return CoReController(pol, load_bank(bank), variant=variant, threshold=threshold)
+    return CoReController(pol, load_bank(bank), variant=variant, threshold=threshold, oracle=oracle)

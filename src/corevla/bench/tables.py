@@ -90,9 +90,14 @@ DASH = "–"
 
 
 def method_label(method: str) -> str:
-    if method.endswith("+conformal"):  # a variant detecting with the conformal band
-        return f"{METHOD_LABELS.get(method[: -len('+conformal')], method)} (conformal)"
-    return METHOD_LABELS.get(method, method)
+    """``CoRe``, ``CoRe (conformal)``, ``CoRe (oracle trigger)``, ``CoRe (conformal, oracle trigger)``."""
+    notes, base = [], method
+    for suffix, note in (("+oracle", "oracle trigger"), ("+conformal", "conformal")):
+        if suffix in base:
+            base = base.replace(suffix, "")
+            notes.insert(0, note)
+    label = METHOD_LABELS.get(base, base)
+    return f"{label} ({', '.join(notes)})" if notes else label
 
 
 def row_label(policy: str, method: str) -> str:

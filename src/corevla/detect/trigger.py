@@ -41,7 +41,7 @@ class TriggerEvent:
     task: str  # task k whose bank scored the query
     score: float  # s_t at the trigger
     threshold: float  # tau_k(t) at the trigger
-    reason: str  # "consec" or "plateau"
+    reason: str  # "consec", "plateau" or "oracle" (forced: Detector.update(force=True))
     run: tuple[float, ...]  # the scores of the run that fired, oldest first
 
 
@@ -101,6 +101,12 @@ class TriggerRule:
             self.above, self.plateau = [], []
             self.refractory_left = self.refractory
         return fired
+
+    def force(self) -> None:
+        """An external trigger at this query (the detection oracle of ``core+oracle``): the
+        runs restart and the refractory period starts, as after a trigger of the rule's own."""
+        self.above, self.plateau = [], []
+        self.refractory_left = self.refractory
 
     def skip(self, task: str) -> None:
         """Advance one query that has no score (a task without a bank): the runs restart, as
@@ -165,21 +171,29 @@ class Detector:
         m, g = tb.band.at(self.t if t is None else t)
         return m + self.bank.conformal.c * g
 
-    def update(self, h, task: str) -> TriggerEvent | None:
+    def update(self, h, task: str, force: bool = False) -> TriggerEvent | None:
         """Score one policy query under the current instruction's task; return a
-        TriggerEvent when the trigger fires."""
+        TriggerEvent when the trigger fires. ``force`` makes this query trigger whatever
+        its score (reason "oracle", unless the rule fires on its own here)."""
         if self.unbanked == "skip" and task not in self.scorers:
             refractory = self.rule.in_refractory
             self.rule.skip(task)
             self.unscored += 1
+            event = None
+            if force:
+                self.rule.force()
+                event = TriggerEvent(self.t, task, float("nan"), float("nan"), "oracle", ())
             if self.keep_history:
-                self.history.append(QueryRecord(self.t, task, float("nan"), float("nan"), refractory, None))
+                self.history.append(QueryRecord(self.t, task, float("nan"), float("nan"), refractory, event))
             self.t += 1
-            return None
+            return event
         s = self.score(h, task)
         thr = self.threshold(task)
         refractory = self.rule.in_refractory
         fired = self.rule.step(s, thr, task)
+        if force and not fired:
+            self.rule.force()
+            fired = ("oracle", (s,))
         event = None
         if fired:
             event = TriggerEvent(self.t, task, s, thr, fired[0], fired[1])

@@ -18,6 +18,10 @@ from corevla.envs.langswitch.env import ARM_DOF, GRIPPER_CLOSED, GRIPPER_OPEN, L
 Actions = Generator[np.ndarray, None, object]
 
 DOWN = np.array([0.0, 0.0, -1.0])
+# A planned path longer than this many control steps (50 s at 20 Hz) is refused as a
+# planner pathology (seen: a 9,878-step screw transit after a random policy scattered the
+# cubes); the recorded recoveries of trained policies take at most ~800 steps in all.
+MAX_PATH_STEPS = 1000
 
 
 class PlanningError(RuntimeError):
@@ -65,27 +69,27 @@ class Planner:
         target = np.concatenate([pose.p, pose.q])
         if straight:
             res = _safe(self.mp.plan_screw, target, self._current(), time_step=self.dt)
-            if res["status"] == "Success":
+            if _usable(res):
                 return res["position"]
             here = self.tcp()
             turn = np.concatenate([here.p, pose.q])
             first = _safe(self.mp.plan_screw, turn, self._current(), time_step=self.dt)
-            if first["status"] == "Success" and len(first["position"]):
+            if _usable(first) and len(first["position"]):
                 q_mid = self._current().copy()
                 q_mid[: ARM_DOF] = first["position"][-1]
                 second = _safe(self.mp.plan_screw, target, q_mid, time_step=self.dt)
-                if second["status"] == "Success":
+                if _usable(second, already=len(first["position"])):
                     return np.concatenate([first["position"], second["position"]])
         res = _safe(self.mp.plan_qpos_to_pose, target, self._current(), time_step=self.dt, planning_time=1, wrt_world=True)
-        if res["status"] != "Success":
-            raise PlanningError(f"no path to TCP pose p={np.round(pose.p, 3)}: {res['status']}")
+        if not _usable(res):
+            raise PlanningError(f"no path to TCP pose p={np.round(pose.p, 3)}: {_status(res)}")
         return res["position"]
 
     def plan_qpos(self, q_goal: np.ndarray) -> np.ndarray:
         goal = [np.asarray(q_goal[:ARM_DOF], dtype=np.float64)]
         res = _safe(self.mp.plan_qpos_to_qpos, goal, self._current(), time_step=self.dt, planning_time=1)
-        if res["status"] != "Success":
-            raise PlanningError(f"no joint-space path to q={np.round(q_goal[:ARM_DOF], 3)}: {res['status']}")
+        if not _usable(res):
+            raise PlanningError(f"no joint-space path to q={np.round(q_goal[:ARM_DOF], 3)}: {_status(res)}")
         return res["position"]
 
     # --------------------------------------------------------------- motions
@@ -145,6 +149,17 @@ def _safe(fn, *args, **kwargs) -> dict:
         return fn(*args, **kwargs)
     except (RuntimeError, ValueError) as e:  # e.g. toppra "Fail to parameterize path"
         return {"status": f"{type(e).__name__}: {e}"}
+
+
+def _usable(res: dict, already: int = 0) -> bool:
+    """A successful plan whose path (after ``already`` steps planned before it) fits MAX_PATH_STEPS."""
+    return res["status"] == "Success" and already + len(res["position"]) <= MAX_PATH_STEPS
+
+
+def _status(res: dict) -> str:
+    if res["status"] == "Success":
+        return f"the path has {len(res['position'])} steps, more than MAX_PATH_STEPS = {MAX_PATH_STEPS}"
+    return str(res["status"])
 
 
 def run(env: LangSwitchEnv, actions: Iterator[np.ndarray], max_steps: int | None = None):
