@@ -15,22 +15,29 @@ import pytest
 pytestmark = pytest.mark.sim
 
 
+def gaussian_bank(pol, loc: float, scale: float, seed: int):
+    """A bank for every skill fitted on N(loc, scale) latents of the policy's width."""
+    from corevla.config import CoReConfig
+    from corevla.detect import fit_bank
+    from corevla.envs.langswitch.instructions import SKILLS
+
+    d = pol.metadata.latent_dim
+    rng = np.random.default_rng(seed)
+    eps = {k: [rng.normal(loc, scale, (12, d)) for _ in range(8)] for k in SKILLS}
+    return fit_bank(eps, pol.metadata.name, d, 8, CoReConfig(), seeds_by_task={k: list(range(8)) for k in SKILLS},
+                    conformal=False, extra=dict(action_std=[0.5] * 7), progress=False)
+
+
 def test_core_loop_recovers_and_records_every_stage(tmp_path):
     from corevla.bench.episode import run_episode
     from corevla.config import CoReConfig
     from corevla.core import CoReController
-    from corevla.detect import fit_bank
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.envs.langswitch.instructions import SKILLS
     from corevla.envs.langswitch.pairs import make_spec
     from corevla.policy.minivla.weights import load_untrained_policy
 
     pol = load_untrained_policy(0)
-    d = pol.metadata.latent_dim
-    rng = np.random.default_rng(0)
-    eps = {k: [rng.normal(3.0, 0.1, (12, d)) for _ in range(8)] for k in SKILLS}  # far from its latents
-    bank = fit_bank(eps, pol.metadata.name, d, 8, CoReConfig(), seeds_by_task={k: list(range(8)) for k in SKILLS},
-                    conformal=False, extra=dict(action_std=[0.5] * 7), progress=False)
+    bank = gaussian_bank(pol, 3.0, 0.1, seed=0)  # far from its latents
     env = LangSwitchEnv(camera_size=128)  # minivla's image size
     core = CoReController(pol, bank, dataclasses.replace(CoReConfig(), refractory_queries=2))  # short refractory
     core.frames_dir = tmp_path / "frames"  # what `corevla eval --save-frames` sets
@@ -65,20 +72,13 @@ def test_oracle_trigger_recovers_at_the_first_query_after_the_switch():
     """``core+oracle`` (detection ablation): a bank under which the policy's latents are in
     distribution never fires by itself, yet the first query under l' starts a recovery."""
     from corevla.bench.episode import run_episode
-    from corevla.config import CoReConfig
     from corevla.core import CoReController
-    from corevla.detect import fit_bank
     from corevla.envs.langswitch.env import LangSwitchEnv
-    from corevla.envs.langswitch.instructions import SKILLS
     from corevla.envs.langswitch.pairs import make_spec
     from corevla.policy.minivla.weights import load_untrained_policy
 
     pol = load_untrained_policy(0)
-    d = pol.metadata.latent_dim
-    rng = np.random.default_rng(1)
-    eps = {k: [rng.normal(0.0, 100.0, (12, d)) for _ in range(8)] for k in SKILLS}  # wide: everything is inside
-    bank = fit_bank(eps, pol.metadata.name, d, 8, CoReConfig(), seeds_by_task={k: list(range(8)) for k in SKILLS},
-                    conformal=False, extra=dict(action_std=[0.5] * 7), progress=False)
+    bank = gaussian_bank(pol, 0.0, 100.0, seed=1)  # wide: everything is inside
     env = LangSwitchEnv(camera_size=128)
     m_a = dict(pick=132, push=60, pull=55, place=144, stack=310)
     for oracle in (False, True):
