@@ -46,7 +46,7 @@ class RecoveryRecord:
     """What one recovery decided and did (kept in the episode record)."""
 
     trigger_step: int
-    trigger_score: float
+    trigger_score: float | None  # None: an oracle trigger on a query no bank scored
     anchor_index: int
     anchor_step: int
     anchor_kind: str
@@ -66,8 +66,13 @@ class RecoveryRecord:
     frames: list[str] = field(default_factory=list)  # PNGs written with --save-frames
     trigger_query: int = -1  # detector query index t of the trigger
     trigger_reason: str = ""  # "consec", "plateau" or "oracle" (core+oracle)
-    trigger_threshold: float = 0.0  # tau_k(t) at the trigger
+    trigger_threshold: float | None = 0.0  # tau_k(t) at the trigger (None as for the score)
     score_trace: list[float | None] = field(default_factory=list)  # s_t of every query since the switch, up to the trigger
+
+
+def _finite(x: float) -> float | None:
+    """A score for the episode record: None for NaN (strict JSON has no NaN)."""
+    return None if np.isnan(x) else float(x)
 
 
 def write_strip(path, anchor_images: dict, imagined: list[dict], max_cols: int = 16) -> str:
@@ -219,9 +224,9 @@ class CoReController:
         anchor = find_anchor(self.trace, self.policy, self.switched_from, self.prompt, self.sigma, half,
                              cfg.anchor_delta, noise_seed=POLICY_SEED_OFFSET + self.seed)
         af = self.trace[anchor.index]
-        rec = RecoveryRecord(self.step, float(event.score), anchor.index, af.step, anchor.kind, anchor.h_star,
+        rec = RecoveryRecord(self.step, _finite(event.score), anchor.index, af.step, anchor.kind, anchor.h_star,
                              trigger_query=int(event.query_index), trigger_reason=event.reason,
-                             trigger_threshold=float(event.threshold), score_trace=self._score_trace())
+                             trigger_threshold=_finite(event.threshold), score_trace=self._score_trace())
         live = emb.object_poses()
         remainder = np.zeros((0, 7))
         if self.variant == "episode-reset":
