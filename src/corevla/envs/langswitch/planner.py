@@ -19,7 +19,7 @@ Actions = Generator[np.ndarray, None, object]
 
 DOWN = np.array([0.0, 0.0, -1.0])
 # A planned path longer than this many control steps (50 s at 20 Hz) is refused as a
-# planner pathology (seen: a 9,878-step screw transit after a random policy scattered the
+# planner pathology (seen: a 9,878-step transit path after a random policy scattered the
 # cubes); the recorded recoveries of trained policies take at most ~800 steps in all.
 MAX_PATH_STEPS = 1000
 
