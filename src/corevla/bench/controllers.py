@@ -7,6 +7,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from corevla.bench.tables import CONFORMAL_SUFFIX, ORACLE_SUFFIX, split_method
 from corevla.envs.langswitch.env import LangSwitchEnv
 from corevla.envs.langswitch.expert import ScriptedExpert
 from corevla.envs.langswitch.instructions import Instruction
@@ -108,10 +109,6 @@ def default_bank(policy: str) -> Path | None:
     return folder / BUNDLED_BANK.name
 
 
-CONFORMAL_SUFFIX = "+conformal"  # a recovery method detecting with SAFE's functional band
-ORACLE_SUFFIX = "+oracle"  # detection ablation: the first query after the switch triggers
-
-
 class MethodSpec(NamedTuple):
     variant: str  # "bare" or a CoRe variant (corevla.core.VARIANTS)
     threshold: str  # the detector's threshold kind: "quantile" or "conformal"
@@ -126,13 +123,7 @@ def parse_method(method: str) -> MethodSpec:
     method, an ablation that shows what the stages after detection achieve)."""
     from corevla.core import VARIANTS
 
-    variant, flags = method, set()
-    while True:
-        suffix = next((x for x in (CONFORMAL_SUFFIX, ORACLE_SUFFIX) if variant.endswith(x) and x not in flags), None)
-        if suffix is None:
-            break
-        flags.add(suffix)
-        variant = variant[: -len(suffix)]
+    variant, flags = split_method(method)
     spec = MethodSpec(variant, "conformal" if CONFORMAL_SUFFIX in flags else "quantile", ORACLE_SUFFIX in flags)
     if variant == "bare" and not flags:
         return spec

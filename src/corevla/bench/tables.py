@@ -89,13 +89,25 @@ TIMING_LETTER = {"shallow": "S", "mid": "M", "deep": "D"}
 DASH = "–"
 
 
+CONFORMAL_SUFFIX = "+conformal"  # a recovery method detecting with SAFE's functional band
+ORACLE_SUFFIX = "+oracle"  # detection ablation: the first query after the switch triggers
+SUFFIX_NOTES = {CONFORMAL_SUFFIX: "conformal", ORACLE_SUFFIX: "oracle trigger"}  # label order
+
+
+def split_method(method: str) -> tuple[str, frozenset[str]]:
+    """``core+oracle+conformal`` -> ("core", {"+conformal", "+oracle"}): the method's suffixes,
+    each stripped at most once from the end, in any order (validated by ``parse_method``)."""
+    base, flags = method, set()
+    while suffix := next((x for x in SUFFIX_NOTES if base.endswith(x) and x not in flags), None):
+        flags.add(suffix)
+        base = base[: -len(suffix)]
+    return base, frozenset(flags)
+
+
 def method_label(method: str) -> str:
     """``CoRe``, ``CoRe (conformal)``, ``CoRe (oracle trigger)``, ``CoRe (conformal, oracle trigger)``."""
-    notes, base = [], method
-    for suffix, note in (("+oracle", "oracle trigger"), ("+conformal", "conformal")):
-        if suffix in base:
-            base = base.replace(suffix, "")
-            notes.insert(0, note)
+    base, flags = split_method(method)
+    notes = [note for suffix, note in SUFFIX_NOTES.items() if suffix in flags]
     label = METHOD_LABELS.get(base, base)
     return f"{label} ({', '.join(notes)})" if notes else label
 
