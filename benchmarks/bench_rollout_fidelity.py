@@ -17,8 +17,9 @@ to the shorter length and the distance is taken between the FK TCP positions at 
 aligned step. Reported: synth-vs-GT (``synth`` vs ``gt_a``), the GT-vs-GT floor
 (``gt_a`` vs ``gt_b``, different noise seeds) over all anchors and over only the anchors
 whose synthesized rollout exists (a synthesis error drops an anchor from synth-vs-GT
-alone), and the ratios of the medians. The issue's goal: median below 2 cm and within
-1.5x of the floor on the same anchors.
+alone), and the ratios of the medians, the same-anchor one with a paired bootstrap 95 %
+interval over anchors (``bootstrap_ratio_ci``). The issue's goal: median below 2 cm and
+within 1.5x of the floor on the same anchors.
 
 Anchors: the state at the switch tick of LangSwitch pair episodes driven by the scripted
 expert before the switch (pairs and timings cycle with the seed; expert M_A for the switch
@@ -60,6 +61,28 @@ import bench_synth_fidelity as sf  # noqa: E402
 
 NOISE_OFFSET = 1_000_000  # as the CoRe loop: policy noise keyed by 10^6 + the episode seed
 ROLLOUTS = ("synth", "gt_a", "gt_b")
+BOOTSTRAP_DRAWS = 2000
+BOOTSTRAP_SEED = 0
+
+
+def bootstrap_ratio_ci(synth: np.ndarray, floor: np.ndarray, draws: int = BOOTSTRAP_DRAWS,
+                       seed: int = BOOTSTRAP_SEED, level: float = 0.95) -> tuple[float, float] | None:
+    """Percentile bootstrap interval of median(synth) / median(floor), resampling anchors.
+
+    ``synth`` and ``floor`` are per-anchor divergences on the same anchors (paired): each
+    draw takes one multiset of anchors for both, so the interval reflects which anchors a
+    median over ~100 of them happens to see. None with fewer than 2 anchors.
+    """
+    synth, floor = np.asarray(synth, np.float64), np.asarray(floor, np.float64)
+    if synth.shape != floor.shape or synth.ndim != 1:
+        raise ValueError(f"bootstrap_ratio_ci needs paired 1-D arrays, got {synth.shape} and {floor.shape}")
+    if len(synth) < 2:
+        return None
+    idx = np.random.default_rng(seed).integers(0, len(synth), size=(draws, len(synth)))
+    num, den = np.median(synth[idx], axis=1), np.median(floor[idx], axis=1)
+    r = num[den > 0] / den[den > 0]
+    a = (1.0 - level) / 2
+    return float(np.quantile(r, a)), float(np.quantile(r, 1 - a))
 
 
 def noise_seeds(seed: int) -> dict[str, int]:
@@ -191,6 +214,8 @@ def summarize(records: list[dict]) -> dict:
     ratio = None if med_s is None or not med_f else med_s / med_f
     med_fp = s["gt_vs_gt_synth_anchors"]["median_cm"]
     ratio_paired = None if med_s is None or not med_fp else med_s / med_fp
+    both = [r["divergence_m"] for r in valid if "synth_vs_gt" in r["divergence_m"]]
+    ci = bootstrap_ratio_ci(np.array([d["synth_vs_gt"] for d in both]), np.array([d["gt_vs_gt"] for d in both]))
     stops = {}
     for r in valid:
         for name, ro in r["rollouts"].items():
@@ -201,7 +226,8 @@ def summarize(records: list[dict]) -> dict:
     errors = sum(1 for r in valid if r["errors"])
     goal = None if med_s is None or ratio_paired is None else bool(med_s < 2.0 and ratio_paired <= 1.5)
     return dict(anchors=len(valid), divergence=s, median_ratio_synth_to_floor=ratio,
-                median_ratio_synth_to_floor_same_anchors=ratio_paired, stops=stops,
+                median_ratio_synth_to_floor_same_anchors=ratio_paired,
+                median_ratio_same_anchors_ci95=None if ci is None else list(ci), stops=stops,
                 median_steps=steps, anchors_with_synthesis_errors=errors, goal_met=goal)
 
 
@@ -222,6 +248,10 @@ def format_summary(s: dict, policy_name: str) -> str:
     lines.append(f"median ratio synth/floor: {'n/a' if r is None else f'{r:.2f}'}  "
                  f"(goal: median < 2 cm and ratio <= 1.5: {s['goal_met']}); "
                  f"on the same anchors: {'n/a' if rp is None else f'{rp:.2f}'}")
+    ci = s.get("median_ratio_same_anchors_ci95")
+    if ci:
+        lines.append(f"same-anchor ratio, 95 % bootstrap interval over anchors ({BOOTSTRAP_DRAWS} draws, "
+                     f"seed {BOOTSTRAP_SEED}): {ci[0]:.2f} to {ci[1]:.2f}")
     lines.append(f"stops: {s['stops']}; median control steps: {s['median_steps']}; "
                  f"anchors with a synthesis error: {s['anchors_with_synthesis_errors']}")
     return "\n".join(lines)

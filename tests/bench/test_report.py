@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from corevla.bench.report import load_runs
 from corevla.bench.tables import (
@@ -15,7 +16,9 @@ from corevla.bench.tables import (
     detection_table,
     langswitch_rows,
     langswitch_table,
+    mcnemar_exact_p,
     no_switch_table,
+    paired_table,
     per_cell_paper_table,
     timing_series,
 )
@@ -29,7 +32,7 @@ def _records(dirs):
 
 def test_report_writes_every_table_and_figure(synthetic_report):
     out = synthetic_report
-    for stem in ("langswitch", "per_cell", "no_switch", "ablation", "restored_by_family", "detection"):
+    for stem in ("langswitch", "per_cell", "no_switch", "ablation", "paired", "restored_by_family", "detection"):
         assert (out / f"{stem}.md").read_text().startswith("## ")
         rows = list(csv.reader(io.StringIO((out / f"{stem}.csv").read_text())))
         assert len(rows) >= 2 and all(len(r) == len(rows[0]) for r in rows)
@@ -94,6 +97,25 @@ def test_ablation_follows_the_paper_definitions():
     assert core[2:] == ["83.3", "0.80", "35.0", "5"]  # SR: mean(100, 50, 100); steps: mean(mean(10, 30), 50)
     bare = next(r for r in t.rows if r[1] == "Bare")
     assert bare[2:] == ["0.0", "–", "–", "1"]
+
+
+def test_paired_table_counts_gains_and_losses_on_shared_episodes_only():
+    def ep(method, task, seed, success):
+        return dict(_ep(method, task, "mid", success), seed=seed)
+
+    recs = [ep("bare", "pick-pick", s, s == 0) for s in range(4)]  # bare solves seed 0 only
+    recs += [ep("core", "pick-pick", s, s != 0) for s in range(4)]  # core: all but seed 0 -> gained 3, lost 1
+    recs += [ep("core", "pick-pick", 9, True)]  # no bare twin: not paired
+    recs += [ep("bare", "push-pull", 0, True), ep("core", "push-pull", 0, True)]  # concordant
+    t = paired_table(recs)
+    assert len(t.rows) == 1
+    row = dict(zip(t.header, t.rows[0]))
+    assert row["Methods"] == "CoRe vs Bare" and row["Pk→Pk"] == "3/1" and row["Ps→Pl"] == "0/0"
+    assert row["Switch"] == "3/1" and row["Paired episodes"] == "5" and row["Pc→Pc"] == "–"
+    assert float(row["McNemar p"]) == mcnemar_exact_p(3, 1) == 0.625  # 2 * (1 + 4) / 16
+    assert mcnemar_exact_p(0, 0) == 1.0 and mcnemar_exact_p(10, 0) == 2 / 1024
+    with pytest.raises(ValueError, match=">= 0"):
+        mcnemar_exact_p(-1, 2)
 
 
 def test_detection_table_counts_triggers_delays_and_false_triggers():

@@ -23,3 +23,22 @@ def test_floor_over_the_synthesized_anchors_drives_the_goal(load_benchmark):
     recs[0]["divergence_m"]["synth_vs_gt"] = 0.019  # synth median now 1.8 cm: 1.8 x on the same anchors
     s = rf.summarize(recs)
     assert s["median_ratio_synth_to_floor"] <= 1.5 and s["goal_met"] is False
+
+
+def test_the_same_anchor_ratio_carries_a_paired_bootstrap_interval(load_benchmark):
+    import numpy as np
+    import pytest
+
+    rf = load_benchmark("bench_rollout_fidelity")
+    rng = np.random.default_rng(3)
+    floor = rng.uniform(0.005, 0.03, 200)
+    recs = [_rec(i, 1.5 * f, f) for i, f in enumerate(floor)]  # synth exactly 1.5 x the floor everywhere
+    s = rf.summarize(recs)
+    lo, hi = s["median_ratio_same_anchors_ci95"]
+    assert lo == pytest.approx(1.5) and hi == pytest.approx(1.5)  # paired resampling keeps the ratio
+    recs = [_rec(i, rng.uniform(0.005, 0.05), f) for i, f in enumerate(floor)]  # unrelated: a wide interval
+    lo, hi = rf.summarize(recs)["median_ratio_same_anchors_ci95"]
+    assert lo < rf.summarize(recs)["median_ratio_synth_to_floor_same_anchors"] < hi and hi - lo > 0.2
+    assert rf.bootstrap_ratio_ci(np.ones(1), np.ones(1)) is None
+    with pytest.raises(ValueError, match="paired"):
+        rf.bootstrap_ratio_ci(np.ones(3), np.ones(4))

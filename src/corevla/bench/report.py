@@ -34,6 +34,7 @@ from corevla.bench.tables import (
     detection_table,
     langswitch_rows,
     no_switch_table,
+    paired_table,
     per_cell_paper_table,
     restored_by_family_table,
 )
@@ -131,6 +132,7 @@ def write_report(dirs: list[Path], out: Path | None = None, title: str = "LangSw
         "per_cell": per_cell_paper_table(records),
         "no_switch": no_switch_table(records),
         "ablation": ablation_table(records),
+        "paired": paired_table(records),
         "restored_by_family": restored_by_family_table(records),
         "detection": detection_table(records),
     }

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 
@@ -296,6 +297,68 @@ def ablation_table(records: list[dict]) -> Table:
             "#Restored: objects physically restored per episode (record field `n_restored`). Post-hand Steps: "
             "control steps after the first trigger excluding recovery motion (`post_handoff_steps`), over episodes "
             f"with >= 1 recovery that end in success, mean per cell then macro average. {DASH}: not in the records."
+        ],
+    )
+
+
+def mcnemar_exact_p(gained: int, lost: int) -> float:
+    """Two-sided exact McNemar p-value of ``gained`` vs ``lost`` discordant pairs: the
+    binomial test of ``min(gained, lost)`` successes in ``gained + lost`` fair trials."""
+    if gained < 0 or lost < 0:
+        raise ValueError(f"discordant pair counts must be >= 0, got gained={gained}, lost={lost}")
+    n = gained + lost
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(gained, lost) + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def paired_outcomes(records: list[dict], baseline: tuple[str, str], other: tuple[str, str]) -> dict[str, list[int]]:
+    """Per switch pair (and "switch" over all nine), the paired outcomes of ``other`` against
+    ``baseline`` ((policy, method) each) on the episodes both ran: (task, timing, seed).
+    Returns {pair: [paired episodes, gained, lost]}; gained = ``other`` succeeds where
+    ``baseline`` fails."""
+    runs: dict[tuple[str, str], dict[tuple, bool]] = {baseline: {}, other: {}}
+    for r in _switch_records(records):
+        pm = (r["policy"], r["method"])
+        if pm in runs:
+            runs[pm][(r["task"], r["timing"], r["seed"])] = bool(r["success"])
+    out: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0])
+    a, b = runs[baseline], runs[other]
+    for key in sorted(set(a) & set(b)):
+        for name in (key[0], "switch"):
+            cell = out[name]
+            cell[0] += 1
+            cell[1] += int(b[key] and not a[key])
+            cell[2] += int(a[key] and not b[key])
+    return dict(out)
+
+
+def paired_table(records: list[dict]) -> Table:
+    """Each method against its policy's ``bare`` run (or, without one, its first method) on
+    paired switch episodes: gained / lost per pair, and the exact McNemar p-value overall."""
+    pms = sorted({(r["policy"], r["method"]) for r in _switch_records(records)},
+                 key=lambda pm: (pm[0], pm[1] != "bare", pm[1]))
+    rows = []
+    for pol in sorted({p for p, _ in pms}):
+        mine = [pm for pm in pms if pm[0] == pol]
+        for other in mine[1:]:
+            po = paired_outcomes(records, mine[0], other)
+            if not po:
+                continue
+            n, g, lo = po["switch"]
+            cols = [f"{po[p.name][1]}/{po[p.name][2]}" if p.name in po else DASH for p in PAIRS]
+            rows.append([pol, f"{method_label(other[1])} vs {method_label(mine[0][1])}"] + cols
+                        + [f"{g}/{lo}", f"{mcnemar_exact_p(g, lo):.3g}", str(n)])
+    return Table(
+        "Paired comparison on the same episodes",
+        ["Policy", "Methods"] + [pair_label(p.name) for p in PAIRS] + ["Switch", "McNemar p", "Paired episodes"],
+        rows,
+        [
+            "Episodes paired by (pair, timing, seed) across the two methods' runs. Cells: gained / lost, i.e. "
+            "episodes the first-named method solves and the second does not, and the reverse. McNemar p: "
+            "two-sided exact test on all paired switch episodes. The baseline is the policy's `bare` run, "
+            "or its first method in name order without one."
         ],
     )
 
