@@ -223,11 +223,21 @@ def summarize(records: list[dict]) -> dict:
             stops[name][ro["stop"]] += 1
     steps = {name: float(np.median([r["rollouts"][name]["steps"] for r in valid if name in r["rollouts"]]))
              for name in stops}
+    by_stop: dict[str, list[dict]] = {}
+    for r in valid:
+        ro = r["rollouts"]
+        if "synth_vs_gt" in r["divergence_m"]:
+            by_stop.setdefault(f"synth {ro['synth']['stop']}, GT {ro['gt_a']['stop']}", []).append(r)
+    stop_pairs = {k: dict(anchors=len(v), held=sum(1 for r in v if r.get("held")),
+                          synth_median_cm=stat("synth_vs_gt", v)["median_cm"],
+                          floor_median_cm=stat("gt_vs_gt", v)["median_cm"])
+                  for k, v in sorted(by_stop.items())}
     errors = sum(1 for r in valid if r["errors"])
     goal = None if med_s is None or ratio_paired is None else bool(med_s < 2.0 and ratio_paired <= 1.5)
     return dict(anchors=len(valid), divergence=s, median_ratio_synth_to_floor=ratio,
                 median_ratio_synth_to_floor_same_anchors=ratio_paired,
                 median_ratio_same_anchors_ci95=None if ci is None else list(ci), stops=stops,
+                by_stop=stop_pairs,
                 median_steps=steps, anchors_with_synthesis_errors=errors, goal_met=goal)
 
 
@@ -252,6 +262,12 @@ def format_summary(s: dict, policy_name: str) -> str:
     if ci:
         lines.append(f"same-anchor ratio, 95 % bootstrap interval over anchors ({BOOTSTRAP_DRAWS} draws, "
                      f"seed {BOOTSTRAP_SEED}): {ci[0]:.2f} to {ci[1]:.2f}")
+    if s.get("by_stop"):
+        lines.append("by how the synthesized and the first GT rollout stopped (anchors, of them with a cube held): "
+                     "synth-vs-GT median / floor median, cm")
+        for k, d in s["by_stop"].items():
+            lines.append(f"  {k:28s}{d['anchors']:5d} ({d['held']} held)  {d['synth_median_cm']:.2f} / "
+                         f"{d['floor_median_cm']:.2f}")
     lines.append(f"stops: {s['stops']}; median control steps: {s['median_steps']}; "
                  f"anchors with a synthesis error: {s['anchors_with_synthesis_errors']}")
     return "\n".join(lines)

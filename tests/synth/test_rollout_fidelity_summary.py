@@ -6,6 +6,8 @@ def _rec(seed, synth=None, floor=0.01):
     if synth is not None:
         div["synth_vs_gt"] = synth
     ro = {"gt_a": {"stop": "cap", "steps": 120}, "gt_b": {"stop": "cap", "steps": 120}}
+    if synth is not None:
+        ro["synth"] = {"stop": "cap", "steps": 120}
     return dict(seed=seed, valid=True, divergence_m=div, rollouts=ro, errors={} if synth is not None else {"synth": "x"})
 
 
@@ -23,6 +25,17 @@ def test_floor_over_the_synthesized_anchors_drives_the_goal(load_benchmark):
     recs[0]["divergence_m"]["synth_vs_gt"] = 0.019  # synth median now 1.8 cm: 1.8 x on the same anchors
     s = rf.summarize(recs)
     assert s["median_ratio_synth_to_floor"] <= 1.5 and s["goal_met"] is False
+    # every rollout of _rec stops at the cap; the anchors without synthesis are not in the breakdown
+    recs[0]["rollouts"]["synth"] = {"stop": "contact", "steps": 40}
+    recs[1]["rollouts"]["synth"] = {"stop": "cap", "steps": 120}
+    recs[1]["held"] = "red"
+    by = rf.summarize(recs)["by_stop"]
+    assert set(by) == {"synth contact, GT cap", "synth cap, GT cap"}
+    c = by["synth contact, GT cap"]
+    assert (c["anchors"], c["held"]) == (1, 0)
+    assert abs(c["synth_median_cm"] - 1.9) < 1e-9 and abs(c["floor_median_cm"] - 0.8) < 1e-9
+    assert (by["synth cap, GT cap"]["anchors"], by["synth cap, GT cap"]["held"]) == (2, 1)  # anchors 1 and 2
+    assert "synth contact, GT cap" in rf.format_summary(rf.summarize(recs), "p")
 
 
 def test_the_same_anchor_ratio_carries_a_paired_bootstrap_interval(load_benchmark):
