@@ -107,8 +107,10 @@ def test_paired_table_counts_gains_and_losses_on_shared_episodes_only():
     recs += [ep("core", "pick-pick", s, s != 0) for s in range(4)]  # core: all but seed 0 -> gained 3, lost 1
     recs += [ep("core", "pick-pick", 9, True)]  # no bare twin: not paired
     recs += [ep("bare", "push-pull", 0, True), ep("core", "push-pull", 0, True)]  # concordant
+    recs += [ep("core+oracle", "pick-pick", s, True) for s in range(4)]  # vs core: gained 1; vs bare: 3/0
     t = paired_table(recs)
-    assert len(t.rows) == 1
+    assert [r[1] for r in t.rows] == ["CoRe vs Bare", "CoRe (oracle trigger) vs Bare", "CoRe (oracle trigger) vs CoRe"]
+    assert t.rows[1][2] == "3/0" and t.rows[2][2] == "1/0" and t.rows[2][-1] == "4"
     row = dict(zip(t.header, t.rows[0]))
     assert row["Methods"] == "CoRe vs Bare" and row["Pk→Pk"] == "3/1" and row["Ps→Pl"] == "0/0"
     assert row["Switch"] == "3/1" and row["Paired episodes"] == "5" and row["Pc→Pc"] == "–"

@@ -335,21 +335,23 @@ def paired_outcomes(records: list[dict], baseline: tuple[str, str], other: tuple
 
 
 def paired_table(records: list[dict]) -> Table:
-    """Each method against its policy's ``bare`` run (or, without one, its first method) on
-    paired switch episodes: gained / lost per pair, and the exact McNemar p-value overall."""
+    """Every two methods of a policy on their paired switch episodes: gained / lost per pair,
+    and the exact McNemar p-value overall. The baseline of a row is the method that sorts
+    first (``bare`` before all others, then by name)."""
     pms = sorted({(r["policy"], r["method"]) for r in _switch_records(records)},
                  key=lambda pm: (pm[0], pm[1] != "bare", pm[1]))
     rows = []
     for pol in sorted({p for p, _ in pms}):
         mine = [pm for pm in pms if pm[0] == pol]
-        for other in mine[1:]:
-            po = paired_outcomes(records, mine[0], other)
-            if not po:
-                continue
-            n, g, lo = po["switch"]
-            cols = [f"{po[p.name][1]}/{po[p.name][2]}" if p.name in po else DASH for p in PAIRS]
-            rows.append([pol, f"{method_label(other[1])} vs {method_label(mine[0][1])}"] + cols
-                        + [f"{g}/{lo}", f"{mcnemar_exact_p(g, lo):.3g}", str(n)])
+        for i, base in enumerate(mine):
+            for other in mine[i + 1:]:
+                po = paired_outcomes(records, base, other)
+                if not po:
+                    continue
+                n, g, lo = po["switch"]
+                cols = [f"{po[p.name][1]}/{po[p.name][2]}" if p.name in po else DASH for p in PAIRS]
+                rows.append([pol, f"{method_label(other[1])} vs {method_label(base[1])}"] + cols
+                            + [f"{g}/{lo}", f"{mcnemar_exact_p(g, lo):.3g}", str(n)])
     return Table(
         "Paired comparison on the same episodes",
         ["Policy", "Methods"] + [pair_label(p.name) for p in PAIRS] + ["Switch", "McNemar p", "Paired episodes"],
@@ -357,8 +359,8 @@ def paired_table(records: list[dict]) -> Table:
         [
             "Episodes paired by (pair, timing, seed) across the two methods' runs. Cells: gained / lost, i.e. "
             "episodes the first-named method solves and the second does not, and the reverse. McNemar p: "
-            "two-sided exact test on all paired switch episodes. The baseline is the policy's `bare` run, "
-            "or its first method in name order without one."
+            "two-sided exact test on all paired switch episodes. Every two methods of a policy are compared; "
+            "the second-named (the baseline) is `bare` where present, else the one first in name order."
         ],
     )
 
