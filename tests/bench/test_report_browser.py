@@ -39,7 +39,7 @@ def test_report_page_in_headless_chromium(synthetic_report, tmp_path):
     c = res.checks
     assert res.console_errors == [], res.console_errors
     assert c["ready"] == "complete" and c["title"] == "Synthetic LangSwitch"
-    assert c["tables"] == 6 and all(n >= 1 for n in c["rows"]), c["rows"]
+    assert c["tables"] == 7 and all(n >= 1 for n in c["rows"]), c["rows"]  # report.write_report's tables
     assert c["main_cell"] == "pi0"
     srcs = {src: ok for src, ok, _ in c["images"]}
     assert set(srcs) == {"timing.png", "restoration_by_family.png", "planning_vs_physical.png"}
