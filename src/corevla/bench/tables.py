@@ -360,7 +360,7 @@ def paired_table(records: list[dict]) -> Table:
             "Episodes paired by (pair, timing, seed) across the two methods' runs. Cells: gained / lost, i.e. "
             "episodes the first-named method solves and the second does not, and the reverse. McNemar p: "
             "two-sided exact test on all paired switch episodes. Every two methods of a policy are compared; "
-            "the second-named (the baseline) is `bare` where present, else the one first in name order."
+            "the second-named is the one that sorts first (`bare`, then by name)."
         ],
     )
 
