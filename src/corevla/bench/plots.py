@@ -51,7 +51,7 @@ def plot_timing(records: list[dict], path: Path) -> Path | None:
         ax.set_title(pol)
         ax.set_xlabel("switch timing")
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower left", fontsize=8)
+        ax.legend(loc="center left", fontsize=8)  # bare lies low, recovery methods high
     axes[0][0].set_ylabel("success (%), mean over pairs")
     fig.suptitle("Success per injection timing")
     fig.tight_layout()
