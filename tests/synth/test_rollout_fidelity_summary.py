@@ -1,5 +1,8 @@
 """bench_rollout_fidelity.summarize: the goal compares synth with the floor on the same anchors."""
 
+import numpy as np
+import pytest
+
 
 def _rec(seed, synth=None, floor=0.01):
     div = {"gt_vs_gt": floor}
@@ -39,9 +42,6 @@ def test_floor_over_the_synthesized_anchors_drives_the_goal(load_benchmark):
 
 
 def test_the_same_anchor_ratio_carries_a_paired_bootstrap_interval(load_benchmark):
-    import numpy as np
-    import pytest
-
     rf = load_benchmark("bench_rollout_fidelity")
     rng = np.random.default_rng(3)
     floor = rng.uniform(0.005, 0.03, 200)
