@@ -209,13 +209,14 @@ def summarize(records: list[dict]) -> dict:
     s = {k: stat(k) for k in keys}
     # the floor over only the anchors whose synthesized rollout exists (a synthesis error
     # drops an anchor from synth-vs-GT but not from GT-vs-GT)
-    s["gt_vs_gt_synth_anchors"] = stat("gt_vs_gt", [r for r in valid if "synth_vs_gt" in r["divergence_m"]])
+    synthesized = [r for r in valid if "synth_vs_gt" in r["divergence_m"]]
+    s["gt_vs_gt_synth_anchors"] = stat("gt_vs_gt", synthesized)
     med_s, med_f = s["synth_vs_gt"]["median_cm"], s["gt_vs_gt"]["median_cm"]
     ratio = None if med_s is None or not med_f else med_s / med_f
     med_fp = s["gt_vs_gt_synth_anchors"]["median_cm"]
     ratio_paired = None if med_s is None or not med_fp else med_s / med_fp
-    both = [r["divergence_m"] for r in valid if "synth_vs_gt" in r["divergence_m"]]
-    ci = bootstrap_ratio_ci(np.array([d["synth_vs_gt"] for d in both]), np.array([d["gt_vs_gt"] for d in both]))
+    ci = bootstrap_ratio_ci(np.array([r["divergence_m"]["synth_vs_gt"] for r in synthesized]),
+                            np.array([r["divergence_m"]["gt_vs_gt"] for r in synthesized]))
     stops = {}
     for r in valid:
         for name, ro in r["rollouts"].items():
@@ -224,10 +225,9 @@ def summarize(records: list[dict]) -> dict:
     steps = {name: float(np.median([r["rollouts"][name]["steps"] for r in valid if name in r["rollouts"]]))
              for name in stops}
     by_stop: dict[str, list[dict]] = {}
-    for r in valid:
+    for r in synthesized:
         ro = r["rollouts"]
-        if "synth_vs_gt" in r["divergence_m"]:
-            by_stop.setdefault(f"synth {ro['synth']['stop']}, GT {ro['gt_a']['stop']}", []).append(r)
+        by_stop.setdefault(f"synth {ro['synth']['stop']}, GT {ro['gt_a']['stop']}", []).append(r)
     stop_pairs = {k: dict(anchors=len(v), held=sum(1 for r in v if r.get("held")),
                           synth_median_cm=stat("synth_vs_gt", v)["median_cm"],
                           floor_median_cm=stat("gt_vs_gt", v)["median_cm"])

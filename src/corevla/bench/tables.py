@@ -313,45 +313,47 @@ def mcnemar_exact_p(gained: int, lost: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
-def paired_outcomes(records: list[dict], baseline: tuple[str, str], other: tuple[str, str]) -> dict[str, list[int]]:
+def _switch_outcomes(records: list[dict]) -> dict[tuple[str, str], dict[tuple, bool]]:
+    """Per (policy, method), the success of each valid switch episode keyed (task, timing, seed)."""
+    runs: dict[tuple[str, str], dict[tuple, bool]] = defaultdict(dict)
+    for r in _switch_records(records):
+        runs[(r["policy"], r["method"])][(r["task"], r["timing"], r["seed"])] = bool(r["success"])
+    return runs
+
+
+def paired_outcomes(baseline: dict[tuple, bool], other: dict[tuple, bool]) -> dict[str, list[int]]:
     """Per switch pair (and "switch" over all nine), the paired outcomes of ``other`` against
-    ``baseline`` ((policy, method) each) on the episodes both ran: (task, timing, seed).
+    ``baseline`` (outcomes from :func:`_switch_outcomes`) on the episodes both ran.
     Returns {pair: [paired episodes, gained, lost]}; gained = ``other`` succeeds where
     ``baseline`` fails."""
-    runs: dict[tuple[str, str], dict[tuple, bool]] = {baseline: {}, other: {}}
-    for r in _switch_records(records):
-        pm = (r["policy"], r["method"])
-        if pm in runs:
-            runs[pm][(r["task"], r["timing"], r["seed"])] = bool(r["success"])
     out: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0])
-    a, b = runs[baseline], runs[other]
-    for key in sorted(set(a) & set(b)):
+    for key in sorted(set(baseline) & set(other)):
         for name in (key[0], "switch"):
             cell = out[name]
             cell[0] += 1
-            cell[1] += int(b[key] and not a[key])
-            cell[2] += int(a[key] and not b[key])
+            cell[1] += int(other[key] and not baseline[key])
+            cell[2] += int(baseline[key] and not other[key])
     return dict(out)
 
 
 def paired_table(records: list[dict]) -> Table:
     """Every two methods of a policy on their paired switch episodes: gained / lost per pair,
     and the exact McNemar p-value overall. The baseline of a row is the method that sorts
-    first (``bare`` before all others, then by name)."""
-    pms = sorted({(r["policy"], r["method"]) for r in _switch_records(records)},
-                 key=lambda pm: (pm[0], pm[1] != "bare", pm[1]))
+    first (``bare`` before all others, then by name: :func:`_policy_methods`)."""
+    runs = _switch_outcomes(records)
+    pms = _policy_methods(_switch_records(records))
     rows = []
-    for pol in sorted({p for p, _ in pms}):
-        mine = [pm for pm in pms if pm[0] == pol]
-        for i, base in enumerate(mine):
-            for other in mine[i + 1:]:
-                po = paired_outcomes(records, base, other)
-                if not po:
-                    continue
-                n, g, lo = po["switch"]
-                cols = [f"{po[p.name][1]}/{po[p.name][2]}" if p.name in po else DASH for p in PAIRS]
-                rows.append([pol, f"{method_label(other[1])} vs {method_label(base[1])}"] + cols
-                            + [f"{g}/{lo}", f"{mcnemar_exact_p(g, lo):.3g}", str(n)])
+    for i, base in enumerate(pms):
+        for other in pms[i + 1:]:
+            if other[0] != base[0]:
+                continue
+            po = paired_outcomes(runs[base], runs[other])
+            if not po:
+                continue
+            n, g, lo = po["switch"]
+            cols = [f"{po[p.name][1]}/{po[p.name][2]}" if p.name in po else DASH for p in PAIRS]
+            rows.append([base[0], f"{method_label(other[1])} vs {method_label(base[1])}"] + cols
+                        + [f"{g}/{lo}", f"{mcnemar_exact_p(g, lo):.3g}", str(n)])
     return Table(
         "Paired comparison on the same episodes",
         ["Policy", "Methods"] + [pair_label(p.name) for p in PAIRS] + ["Switch", "McNemar p", "Paired episodes"],
