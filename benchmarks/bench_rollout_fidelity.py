@@ -18,7 +18,8 @@ aligned step. Reported: synth-vs-GT (``synth`` vs ``gt_a``), the GT-vs-GT floor
 (``gt_a`` vs ``gt_b``, different noise seeds) over all anchors and over only the anchors
 whose synthesized rollout exists (a synthesis error drops an anchor from synth-vs-GT
 alone), and the ratios of the medians, the same-anchor one with a paired bootstrap 95 %
-interval over anchors (``bootstrap_ratio_ci``). The issue's goal: median below 2 cm and
+interval over anchors (``bootstrap_ratio_ci``), and both medians split by how the
+synthesized and the first GT rollout stopped. The issue's goal: median below 2 cm and
 within 1.5x of the floor on the same anchors.
 
 Anchors: the state at the switch tick of LangSwitch pair episodes driven by the scripted
