@@ -281,7 +281,8 @@ class CoReController:
     def _start_realign(self, rec, anchor, rejoin, q_star, subset, remainder) -> None:
         self._current, self._anchor, self._remainder = rec, anchor, remainder
         self.recoveries.append(rec)
-        self.recovery = realign(self.emb.prims, list(subset), rejoin, q_star, self.config, self.restore_counts)
+        self.recovery = realign(self.emb.prims, list(subset), rejoin, q_star, self.config, self.restore_counts,
+                                self.emb.half_extents())
 
     def _synth_fn(self):
         synth = self.synth

@@ -5,7 +5,7 @@ import torch
 from corevla.config import CoReConfig
 from corevla.imagine import imagine
 from corevla.probe import arm_divergence, candidate_subsets, displaced_set, forced_set, select_subset
-from corevla.realign import realign, restoration_order
+from corevla.realign import blockers, footprints_overlap, realign, restoration_order
 from corevla.synth.errors import SynthesisError
 from corevla.types import ObjectPose, Observation
 from tests.core.helpers import ScriptedPolicy, cube
@@ -165,3 +165,46 @@ def test_realign_top_first_put_down_cap_and_interventions():
     # restore cap: a second recovery in the same episode does not move those objects again
     res2, _ = _run(realign(FakePrims(live=live), ["low"], rejoin, np.zeros(7), CFG, counts))
     assert res2.restored == [] and res2.interventions[0]["kind"] == "restore_cap"
+
+
+HALF = {n: np.array([0.02, 0.02, 0.02]) for n in ("blue", "purple", "yellow", "red")}
+
+
+def test_footprints_overlap_uses_yaw_and_heights():
+    a = cube("a", 0.0, 0.0)
+    assert footprints_overlap(a, HALF["blue"], cube("b", 0.035, 0.0), HALF["blue"])
+    assert not footprints_overlap(a, HALF["blue"], cube("b", 0.045, 0.0), HALF["blue"])
+    assert footprints_overlap(a, HALF["blue"], cube("b", 0.045, 0.0), HALF["blue"], margin=0.005)  # grown 5 mm each
+    turned = ObjectPose("b", np.array([0.047, 0.0, 0.02]), np.array([np.cos(np.pi / 8), 0, 0, np.sin(np.pi / 8)]))
+    assert footprints_overlap(a, HALF["blue"], turned, HALF["blue"])  # a 45-degree cube reaches 2.83 cm
+    assert not footprints_overlap(a, HALF["blue"], cube("b", 0.0, 0.0, 0.06), HALF["blue"])  # stacked: touching only
+    assert footprints_overlap(a, HALF["blue"], cube("b", 0.0, 0.0, 0.06), HALF["blue"], heights=False)
+
+
+def test_restoration_order_moves_the_occupant_of_a_rejoin_pose_first():
+    """LangSwitch place-pull deep, seed 2014 (session 43): blue's rejoin pose was 1.9 cm from
+    where purple stood; placed first, blue landed on purple (0.040 m off, twice)."""
+    live = {"blue": cube("blue", -0.054, 0.159), "purple": cube("purple", -0.019, 0.123), "yellow": cube("yellow", -0.142, -0.127)}
+    rejoin = {"blue": cube("blue", -0.012, 0.141), "purple": cube("purple", 0.029, 0.074), "yellow": cube("yellow", 0.005, -0.016)}
+    subset = ["blue", "yellow", "purple"]
+    assert restoration_order(subset, live) == subset  # heights alone: the given order
+    order = restoration_order(subset, live, rejoin, HALF)
+    assert order.index("purple") < order.index("blue")
+    # a pyramid: the support's rejoin pose first, and a cube resting on another lifted off first
+    live2 = {"blue": cube("blue", 0.2, 0.0), "red": cube("red", 0.3, 0.0), "purple": cube("purple", 0.3, 0.0, 0.06)}
+    rejoin2 = {"blue": cube("blue", 0.0, 0.0), "red": cube("red", 0.1, 0.0), "purple": cube("purple", 0.0, 0.0, 0.06)}
+    order2 = restoration_order(["purple", "blue", "red"], live2, rejoin2, HALF)
+    assert order2.index("blue") < order2.index("purple") and order2.index("purple") < order2.index("red")
+
+
+def test_realign_restores_a_displaced_object_outside_the_subset_that_blocks_a_rejoin_pose():
+    live = {"blue": cube("blue", 0.2, 0.0), "purple": cube("purple", 0.005, 0.0), "yellow": cube("yellow", 0.3, 0.3)}
+    rejoin = {"blue": cube("blue", 0.0, 0.0), "purple": cube("purple", 0.1, 0.1), "yellow": cube("yellow", 0.0, 0.3)}
+    assert blockers(["blue"], live, rejoin, HALF) == ["purple"]  # yellow is displaced too, but in nobody's way
+    prims = FakePrims(live=live)
+    res, _ = _run(realign(prims, ["blue"], rejoin, np.zeros(7), CFG, {}, HALF))
+    assert [c[1] for c in prims.calls if c[0] == "pick_and_place"] == ["purple", "blue"]
+    assert res.cleared == ["purple"] and res.restored == ["purple", "blue"]
+    # an undisplaced neighbour is never moved
+    live["purple"] = rejoin["purple"]
+    assert blockers(["blue"], live, rejoin, HALF) == []

@@ -27,12 +27,18 @@ class _MP:
         self.calls.append("screw")
         return {"status": "Success", "position": np.zeros((n, 6))}
 
-    def plan_qpos_to_pose(self, target, q, time_step, planning_time, wrt_world):
-        self.calls.append("rrt")
-        return {"status": "Success", "position": np.ones((self.rrt, 6))}
+    joint_limits = [[-2 * np.pi, 2 * np.pi], [-2.06, 2.09], [-3.8, 0.19], [-2 * np.pi, 2 * np.pi], [-1.69, 3.14], [-2 * np.pi, 2 * np.pi], [0, 0.8], [0, 0.8]]
+    ik_solutions = [np.zeros(8)]
+
+    def transform_goal_to_wrt_base(self, target):
+        return target
+
+    def IK(self, goal, q):
+        return "Success", [s.copy() for s in self.ik_solutions]
 
     def plan_qpos_to_qpos(self, goal, q, time_step, planning_time):
-        self.calls.append("rrt-q")
+        self.calls.append("rrt" if len(goal[0]) == 8 else "rrt-q")  # from plan_pose (IK goals) / plan_qpos
+        self.goals = getattr(self, "goals", []) + [np.asarray(goal[0], dtype=np.float64)]
         return {"status": "Success", "position": np.ones((self.rrt, 6))}
 
 
@@ -59,3 +65,35 @@ def test_a_path_longer_than_the_limit_is_refused_and_the_next_method_tried():
     with pytest.raises(P.PlanningError, match="joint-space path .* more than MAX_PATH_STEPS"):
         _planner(_MP(screw=1, rrt=P.MAX_PATH_STEPS + 1)).plan_qpos(np.zeros(6))
     assert len(_planner(_MP(screw=1, rrt=P.MAX_PATH_STEPS)).plan_qpos(np.zeros(6))) == P.MAX_PATH_STEPS
+
+
+def test_nearest_turn_moves_only_the_full_turn_joints_and_stays_in_range():
+    lim = np.array(_MP.joint_limits[:6])
+    ref = np.array([0.64, 0.1, -1.0, 0.0, 0.5, 0.7])
+    q = np.array([0.64 - 2 * np.pi, 0.1, -1.0, -2 * np.pi + 0.1, 0.5, 0.7 + 2 * np.pi])
+    out = P.nearest_turn(q, ref, lim)
+    assert np.allclose(out, [0.64, 0.1, -1.0, 0.1, 0.5, 0.7])
+    # joint 2 spans less than a turn: never moved, even far from the reference
+    assert P.nearest_turn(np.array([0, -3.0, 0, 0, 0, 0]), np.zeros(6), lim)[1] == -3.0
+    # the nearest equivalent would leave the range: one turn less
+    near_edge = P.nearest_turn(np.array([-6.0, 0, 0, 0, 0, 0]), np.array([6.2, 0, 0, 0, 0, 0]), lim)
+    assert -2 * np.pi <= near_edge[0] <= 2 * np.pi and np.isclose(near_edge[0], -6.0 + 2 * np.pi)
+
+
+def test_rrt_fallback_plans_to_the_nearest_equivalent_ik_solution_first():
+    """The restoration that flung a cube: RRT connected to an IK solution a whole turn away
+    on joint 1 (0.64 -> -5.63 rad). Solutions are unwrapped to the current turn and the
+    nearest is planned to first."""
+    mp = _MP(screw=P.MAX_PATH_STEPS + 1, rrt=30)  # no straight path: RRT fallback
+    far = np.zeros(8)
+    far[0], far[3] = 0.64 - 2 * np.pi, 1.5  # joint 1 a turn away (same pose), joint 4 really differs
+    near = np.zeros(8)
+    near[0] = 0.64 - 2 * np.pi  # the same configuration as the current one, one turn down
+    mp.ik_solutions = [far, near]
+    pl = _planner(mp)
+    pl.env = type("E", (), {"qpos": lambda self: np.r_[0.64, np.zeros(7)], "tcp_pose": _Env.tcp_pose})()
+    pl.plan_pose(sapien.Pose([0.4, 0.1, 0.1]))
+    assert mp.calls[-1] == "rrt" and len(mp.goals) == 1
+    assert np.isclose(mp.goals[0][0], 0.64) and np.isclose(mp.goals[0][3], 0.0)  # near, unwrapped
+    goals = P.ik_goals_nearest_first([far, near, near + 1e-5], np.r_[0.64, np.zeros(7)], np.array(_MP.joint_limits[:6]))
+    assert len(goals) == 2 and np.isclose(goals[1][0], 0.64) and np.isclose(goals[1][3], 1.5)

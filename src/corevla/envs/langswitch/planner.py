@@ -24,6 +24,39 @@ DOWN = np.array([0.0, 0.0, -1.0])
 MAX_PATH_STEPS = 1000
 
 
+# IK solutions tried one at a time by the RRT fallback (nearest first); each try plans for at
+# most 1 s.
+MAX_RRT_GOALS = 3
+
+
+def nearest_turn(q: np.ndarray, reference: np.ndarray, limits: np.ndarray) -> np.ndarray:
+    """``q`` with each arm joint whose range spans more than a full turn moved by whole turns
+    (2 pi) to the equivalent angle nearest ``reference`` that stays within ``limits`` [n, 2]."""
+    q = np.asarray(q, dtype=np.float64).copy()
+    for i, (lo, hi) in enumerate(limits):
+        if hi - lo <= 2 * np.pi:
+            continue
+        k = np.round((reference[i] - q[i]) / (2 * np.pi))
+        for turn in (k, k - np.sign(k)):  # nearest first; one turn less if that leaves the range
+            if lo <= q[i] + 2 * np.pi * turn <= hi:
+                q[i] += 2 * np.pi * turn
+                break
+    return q
+
+
+def ik_goals_nearest_first(solutions: list[np.ndarray], current: np.ndarray, limits: np.ndarray) -> list[np.ndarray]:
+    """IK solutions (full qpos) with their arm joints moved to the turn nearest ``current``
+    (:func:`nearest_turn`), duplicates dropped, ordered by the largest arm-joint change."""
+    n = len(limits)
+    goals: list[np.ndarray] = []
+    for s in solutions:
+        g = np.asarray(s, dtype=np.float64).copy()
+        g[:n] = nearest_turn(g[:n], current[:n], limits)
+        if all(np.max(np.abs(g[:n] - o[:n])) > 1e-3 for o in goals):
+            goals.append(g)
+    return sorted(goals, key=lambda g: float(np.max(np.abs(g[:n] - current[:n]))))
+
+
 class PlanningError(RuntimeError):
     """No collision-free path or no IK solution to the requested pose."""
 
@@ -80,10 +113,33 @@ class Planner:
                 second = _safe(self.mp.plan_screw, target, q_mid, time_step=self.dt)
                 if _usable(second, already=len(first["position"])):
                     return np.concatenate([first["position"], second["position"]])
-        res = _safe(self.mp.plan_qpos_to_pose, target, self._current(), time_step=self.dt, planning_time=1, wrt_world=True)
+        res = self._plan_rrt_to_pose(target)
         if not _usable(res):
             raise PlanningError(f"no path to TCP pose p={np.round(pose.p, 3)}: {_status(res)}")
         return res["position"]
+
+    def _plan_rrt_to_pose(self, target: np.ndarray) -> dict:
+        """RRTConnect to the IK solutions of a world-frame TCP pose, nearest first.
+
+        mplib's ``plan_qpos_to_pose`` hands RRTConnect every IK solution, among them ones a
+        whole turn away on the xArm6's +-2 pi joints (1, 4, 6), and the planner may connect to
+        one of those: a restoration once swung joint 1 from 0.64 to -5.63 rad and back and
+        flung the held cube off the table. Here each solution is first moved by whole turns
+        to the equivalent nearest the current configuration (``nearest_turn``), and the
+        solutions are tried one at a time in order of their joint distance from it.
+        """
+        current = self._current()
+        status, solutions = self.mp.IK(self.mp.transform_goal_to_wrt_base(target), current.copy())
+        if status != "Success":
+            return {"status": status}
+        limits = np.asarray(self.mp.joint_limits, dtype=np.float64)[:ARM_DOF]
+        goals = ik_goals_nearest_first([np.asarray(s, dtype=np.float64) for s in solutions], current, limits)
+        res: dict = {"status": "IK Failed! no solution"}
+        for goal in goals[:MAX_RRT_GOALS]:
+            res = _safe(self.mp.plan_qpos_to_qpos, [goal], current.copy(), time_step=self.dt, planning_time=1)
+            if _usable(res):
+                return res
+        return res
 
     def plan_qpos(self, q_goal: np.ndarray) -> np.ndarray:
         goal = [np.asarray(q_goal[:ARM_DOF], dtype=np.float64)]
