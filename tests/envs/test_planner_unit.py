@@ -19,9 +19,6 @@ class _Env:
 class _MP:
     """Screw paths of ``screw`` steps (an int, or one length per call), RRT paths of ``rrt``."""
 
-    def __init__(self, screw, rrt: int):
-        self.screw, self.rrt, self.calls = screw, rrt, []
-
     def plan_screw(self, target, q, time_step):
         n = self.screw if isinstance(self.screw, int) else self.screw[len(self.calls)]
         self.calls.append("screw")
@@ -29,11 +26,28 @@ class _MP:
 
     joint_limits = [[-2 * np.pi, 2 * np.pi], [-2.06, 2.09], [-3.8, 0.19], [-2 * np.pi, 2 * np.pi], [-1.69, 3.14], [-2 * np.pi, 2 * np.pi], [0, 0.8], [0, 0.8]]
     ik_solutions = [np.zeros(8)]
+    closed_pads_collide = False  # the finger pads touch when the gripper joints exceed 0.8
+
+    def __init__(self, screw, rrt: int):
+        self.screw, self.rrt, self.calls = screw, rrt, []
+        mp = self
+
+        class Robot:
+            def set_qpos(self, q, full):
+                mp.q_checked = np.asarray(q, dtype=np.float64)
+
+        class World:
+            def collide_full(self):
+                pad = type("C", (), {"link_name1": "left_inner_finger_pad", "link_name2": "right_inner_finger_pad"})
+                return [pad] if mp.closed_pads_collide and np.max(np.abs(mp.q_checked[6:])) > 0.8 else []
+
+        self.robot, self.planning_world = Robot(), World()
 
     def transform_goal_to_wrt_base(self, target):
         return target
 
     def IK(self, goal, q):
+        self.ik_start = np.asarray(q, dtype=np.float64)
         return "Success", [s.copy() for s in self.ik_solutions]
 
     def plan_qpos_to_qpos(self, goal, q, time_step, planning_time):
@@ -97,3 +111,21 @@ def test_rrt_fallback_plans_to_the_nearest_equivalent_ik_solution_first():
     assert np.isclose(mp.goals[0][0], 0.64) and np.isclose(mp.goals[0][3], 0.0)  # near, unwrapped
     goals = P.ik_goals_nearest_first([far, near, near + 1e-5], np.r_[0.64, np.zeros(7)], np.array(_MP.joint_limits[:6]))
     assert len(goals) == 2 and np.isclose(goals[1][0], 0.64) and np.isclose(goals[1][3], 1.5)
+
+
+def test_plans_start_from_a_gripper_opened_just_enough_to_part_touching_finger_pads():
+    """place-pull deep, seed 2005 (session 43): the gripper closed on nothing, its pads
+    touching, and mplib refused every IK solution ("no IK solution") and plan ("Invalid
+    start") from there."""
+    mp = _MP(screw=P.MAX_PATH_STEPS + 1, rrt=30)
+    mp.closed_pads_collide = True
+    pl = _planner(mp)
+    closed = np.r_[0.3, 0.2, -1.0, 0.0, 0.5, 0.0, 0.805, 0.805]
+    pl.env = type("E", (), {"qpos": lambda self: closed.copy(), "tcp_pose": _Env.tcp_pose})()
+    start = pl._current()
+    assert np.array_equal(start[:6], closed[:6])  # the arm as measured
+    assert 0.7 < np.max(start[6:]) <= 0.8  # opened by 5 % steps, no more than needed
+    pl.plan_pose(sapien.Pose([0.4, 0.1, 0.1]))
+    assert np.array_equal(mp.ik_start, start)
+    mp.closed_pads_collide = False
+    assert np.array_equal(pl._current(), closed)  # no contact: unchanged

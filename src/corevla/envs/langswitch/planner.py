@@ -85,7 +85,24 @@ class Planner:
 
     # ----------------------------------------------------------------- plans
     def _current(self) -> np.ndarray:
-        return self.env.qpos()
+        """The configuration plans start from: the measured one, except that a gripper closed
+        on nothing, whose finger pads touch (mplib counts that as a self-collision, so every
+        IK solution and plan from it would be refused: "Invalid start"), is opened just
+        enough to part them. The arm joints are never changed."""
+        q = self.env.qpos()
+        if not self._fingers_collide(q):
+            return q
+        for f in (0.95, 0.9, 0.8, 0.6, 0.0):
+            opened = q.copy()
+            opened[ARM_DOF:] *= f
+            if not self._fingers_collide(opened):
+                return opened
+        return q
+
+    def _fingers_collide(self, q: np.ndarray) -> bool:
+        """Whether two links of the gripper collide with each other at ``q`` (full qpos)."""
+        self.mp.robot.set_qpos(q, True)
+        return any(_gripper_link(c.link_name1) and _gripper_link(c.link_name2) for c in self.mp.planning_world.collide_full())
 
     def reachable(self, pose: sapien.Pose) -> bool:
         """Whether IK finds a collision-free configuration for a TCP pose."""
@@ -197,6 +214,10 @@ class Planner:
         if np.linalg.norm(c) < 1e-6:
             return np.array([0.0, 1.0, 0.0])
         return c / np.linalg.norm(c)
+
+
+def _gripper_link(name: str) -> bool:
+    return any(k in name for k in ("finger", "knuckle", "pad"))
 
 
 def _safe(fn, *args, **kwargs) -> dict:
