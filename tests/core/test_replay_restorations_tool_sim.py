@@ -1,0 +1,34 @@
+"""tools/replay_restorations.py replays one manifest line of a committed store and logs its restorations."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tools"))
+from replay_restorations import manifest_line  # noqa: E402
+
+pytestmark = pytest.mark.sim
+STORE = ROOT / "results" / "core_s33_pairs_s42"
+
+
+def test_manifest_line_needs_exactly_one_episode():
+    line, bank = manifest_line(STORE, "place-push/shallow/2000")
+    assert line["method"] == "core" and line["seed"] == 2000 and bank.endswith("bank.npz")
+    with pytest.raises(SystemExit, match="20 manifest lines"):
+        manifest_line(STORE, "place-push/shallow/")
+
+
+def test_replay_logs_each_restoration_target_and_outcome():
+    run = subprocess.run([sys.executable, str(ROOT / "tools" / "replay_restorations.py"), str(STORE), "place-push/shallow/2000"],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    targets = re.findall(r"\[restore\] (\w+) -> \[([-\d., ]+)\]", run.stdout)
+    outcomes = re.findall(r"\[restore\]   ok=(True|False) error_m=([\d.]+|None)", run.stdout)
+    assert targets and len(outcomes) == len(targets)
+    assert all(len(t[1].split(",")) == 3 for t in targets)
+    assert re.search(r"place-push/shallow/2000: success=(True|False) steps=\d+", run.stdout)
+    assert "recovery at step" in run.stdout
