@@ -65,11 +65,12 @@ def restoration_order(
     rejoin: dict[str, ObjectPose] | None = None,
     half_extents: dict[str, np.ndarray] | None = None,
 ) -> list[str]:
-    """Top-first (highest live object first: a cube on another is lifted off before it),
-    and, given the rejoin poses and half extents, no object before the ones it must wait for:
-    an object resting on it, an object now sitting where its rejoin pose is (else it would be
-    placed on top of that one), and the support of a rejoin pose stacked on another object's rejoin pose. A cycle
-    falls back to the highest object left."""
+    """Top-first (highest live object first: a cube on another is lifted off before it).
+
+    Given the rejoin poses and half extents, no object goes before the ones it waits for:
+    an object resting on it, an object now sitting where its rejoin pose is (else it would
+    be placed on top of that one), and the object its rejoin pose rests on. A cycle falls
+    back to the highest object left."""
     left = sorted(subset, key=lambda n: -float(live[n].position[2]))
     if rejoin is None or half_extents is None:
         return left

@@ -168,7 +168,7 @@ class Planner:
     # --------------------------------------------------------------- motions
     def follow(self, path: np.ndarray, gripper: float, settle: int = 2) -> Actions:
         if len(path) == 0:  # already there
-            path = self._current()[None, :ARM_DOF]
+            path = self.env.qpos()[None, :ARM_DOF]
         for q in path:
             yield np.concatenate([q, [gripper]]).astype(np.float32)
         for _ in range(settle):
@@ -179,14 +179,14 @@ class Planner:
 
     def gripper(self, target: float, steps: int = 10, start: float | None = None) -> Actions:
         """Hold the arm and ramp the gripper command linearly to ``target``."""
-        q = self._current()[:ARM_DOF]
+        q = self.env.qpos()[:ARM_DOF]
         g0 = target if start is None else start
         for k in range(1, steps + 1):
             g = g0 + (target - g0) * k / steps
             yield np.concatenate([q, [g]]).astype(np.float32)
 
     def hold(self, steps: int, gripper: float) -> Actions:
-        q = self._current()[:ARM_DOF]
+        q = self.env.qpos()[:ARM_DOF]
         for _ in range(steps):
             yield np.concatenate([q, [gripper]]).astype(np.float32)
 
