@@ -95,7 +95,10 @@ def blockers(
     subset: list[str], live: dict[str, ObjectPose], rejoin: dict[str, ObjectPose], half_extents: dict[str, np.ndarray]
 ) -> list[str]:
     """Objects outside ``subset``, away from their own rejoin pose, that sit where an object
-    of ``subset`` is to be placed: realignment restores them too, or the placement fails."""
+    of ``subset`` is to be placed: realignment restores them too, or the placement fails.
+
+    "Away" is more than ``RESTORE_MARGIN``, not the probe's ``displaced_set`` test (3 cm in
+    xy): a cube 2 cm off its own spot can already stand on a neighbour's."""
     out = []
     for b in rejoin:
         if b in subset or b not in live or np.linalg.norm(live[b].position - rejoin[b].position) < RESTORE_MARGIN:

@@ -117,26 +117,28 @@ class Planner:
         wrist in place, then translate), then RRTConnect, whose paths can be long detours.
         """
         target = np.concatenate([pose.p, pose.q])
+        current = self._current()  # one gripper-contact check per plan; copies below, as mplib may clip in place
         if straight:
-            res = _safe(self.mp.plan_screw, target, self._current(), time_step=self.dt)
+            res = _safe(self.mp.plan_screw, target, current.copy(), time_step=self.dt)
             if _usable(res):
                 return res["position"]
             here = self.tcp()
             turn = np.concatenate([here.p, pose.q])
-            first = _safe(self.mp.plan_screw, turn, self._current(), time_step=self.dt)
+            first = _safe(self.mp.plan_screw, turn, current.copy(), time_step=self.dt)
             if _usable(first) and len(first["position"]):
-                q_mid = self._current().copy()
+                q_mid = current.copy()
                 q_mid[: ARM_DOF] = first["position"][-1]
                 second = _safe(self.mp.plan_screw, target, q_mid, time_step=self.dt)
                 if _usable(second, already=len(first["position"])):
                     return np.concatenate([first["position"], second["position"]])
-        res = self._plan_rrt_to_pose(target)
+        res = self._plan_rrt_to_pose(target, current)
         if not _usable(res):
             raise PlanningError(f"no path to TCP pose p={np.round(pose.p, 3)}: {_status(res)}")
         return res["position"]
 
-    def _plan_rrt_to_pose(self, target: np.ndarray) -> dict:
-        """RRTConnect to the IK solutions of a world-frame TCP pose, nearest first.
+    def _plan_rrt_to_pose(self, target: np.ndarray, current: np.ndarray) -> dict:
+        """RRTConnect from ``current`` (full qpos) to the IK solutions of a world-frame TCP
+        pose, nearest first.
 
         mplib's ``plan_qpos_to_pose`` hands RRTConnect every IK solution, among them ones a
         whole turn away on the xArm6's +-2 pi joints (1, 4, 6), and the planner may connect to
@@ -145,7 +147,6 @@ class Planner:
         to the equivalent nearest the current configuration (``nearest_turn``), and the
         solutions are tried one at a time in order of their joint distance from it.
         """
-        current = self._current()
         status, solutions = self.mp.IK(self.mp.transform_goal_to_wrt_base(target), current.copy())
         if status != "Success":
             return {"status": status}
