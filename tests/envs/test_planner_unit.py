@@ -9,6 +9,8 @@ from corevla.envs.langswitch import planner as P
 
 
 class _Env:
+    episode_seed, resets = 0, 1
+
     def qpos(self):
         return np.zeros(8)
 
@@ -46,7 +48,7 @@ class _MP:
     def transform_goal_to_wrt_base(self, target):
         return target
 
-    def IK(self, goal, q):
+    def IK(self, goal, q, n_init_qpos=20):
         self.ik_start = np.asarray(q, dtype=np.float64)
         return "Success", [s.copy() for s in self.ik_solutions]
 
@@ -59,6 +61,7 @@ class _MP:
 def _planner(mp):
     pl = object.__new__(P.Planner)
     pl.env, pl.mp, pl.dt = _Env(), mp, 0.05
+    pl._episode, pl._calls = None, 0
     return pl
 
 
@@ -105,7 +108,7 @@ def test_rrt_fallback_plans_to_the_nearest_equivalent_ik_solution_first():
     near[0] = 0.64 - 2 * np.pi  # the same configuration as the current one, one turn down
     mp.ik_solutions = [far, near]
     pl = _planner(mp)
-    pl.env = type("E", (), {"qpos": lambda self: np.r_[0.64, np.zeros(7)], "tcp_pose": _Env.tcp_pose})()
+    pl.env = type("E", (_Env,), {"qpos": lambda self: np.r_[0.64, np.zeros(7)]})()
     pl.plan_pose(sapien.Pose([0.4, 0.1, 0.1]))
     assert mp.calls[-1] == "rrt" and len(mp.goals) == 1
     assert np.isclose(mp.goals[0][0], 0.64) and np.isclose(mp.goals[0][3], 0.0)  # near, unwrapped
@@ -121,7 +124,7 @@ def test_plans_start_from_a_gripper_opened_just_enough_to_part_touching_finger_p
     mp.closed_pads_collide = True
     pl = _planner(mp)
     closed = np.r_[0.3, 0.2, -1.0, 0.0, 0.5, 0.0, 0.805, 0.805]
-    pl.env = type("E", (), {"qpos": lambda self: closed.copy(), "tcp_pose": _Env.tcp_pose})()
+    pl.env = type("E", (_Env,), {"qpos": lambda self: closed.copy()})()
     start = pl._current()
     assert np.array_equal(start[:6], closed[:6])  # the arm as measured
     assert 0.7 < np.max(start[6:]) <= 0.8  # opened by 5 % steps, no more than needed
@@ -129,3 +132,23 @@ def test_plans_start_from_a_gripper_opened_just_enough_to_part_touching_finger_p
     assert np.array_equal(mp.ik_start, start)
     mp.closed_pads_collide = False
     assert np.array_equal(pl._current(), closed)  # no contact: unchanged
+
+
+def test_planning_rngs_are_seeded_per_call_from_the_episode_not_from_earlier_episodes(monkeypatch):
+    seeds = []
+    monkeypatch.setattr(P, "seed_planning_rngs", seeds.append)
+    pl = _planner(_MP(screw=P.MAX_PATH_STEPS + 1, rrt=30))  # every plan_pose falls back to IK + RRT
+
+    def episode(seed):
+        pl.env.episode_seed, pl.env.resets = seed, pl.env.resets + 1
+        del seeds[:]
+        pl.plan_pose(sapien.Pose([0.4, 0.1, 0.1]))  # one IK, one RRT
+        pl.plan_qpos(np.zeros(6))  # one RRT
+        pl.reachable(sapien.Pose([0.4, 0.1, 0.1]))  # one IK
+        return list(seeds)
+
+    first = episode(5)
+    assert len(first) == 4 and len(set(first)) == 4  # one seed per randomised call, all distinct
+    other = episode(6)
+    assert set(other).isdisjoint(first)
+    assert episode(5) == first  # the same episode again, after another one: the same seeds

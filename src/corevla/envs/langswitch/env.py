@@ -53,6 +53,8 @@ class LangSwitchEnv:
         self.success_now = False
         self.ever_success = False
         self._seg_ids: dict[str, int] | None = None
+        self.episode_seed: int | None = None  # the seed of the last reset; seeds the planner's RNGs
+        self.resets = 0
 
     # ----------------------------------------------------------------- episode
     def reset(self, seed: int, instruction: Instruction | str | None = None) -> SceneView:
@@ -67,6 +69,7 @@ class LangSwitchEnv:
         ins = parse(instruction) if isinstance(instruction, str) else instruction
         self.gym.reset(seed=seed, options={"layout": lay, "instruction": ins, "reconfigure": True})
         self._seg_ids = None  # a rebuilt scene may number its entities anew
+        self.episode_seed, self.resets = int(seed), self.resets + 1
         self.elapsed_steps = 0
         self.success_now = self._eval()
         self.ever_success = False

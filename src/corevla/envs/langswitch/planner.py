@@ -8,7 +8,11 @@ configuration, so every primitive can start from any reachable state.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
 from collections.abc import Generator, Iterator
+from pathlib import Path
 
 import numpy as np
 import sapien
@@ -61,6 +65,41 @@ class PlanningError(RuntimeError):
     """No collision-free path or no IK solution to the requested pose."""
 
 
+# ``ompl::RNG::setSeed(std::uint_fast32_t)``: reseeds the generator OMPL draws every new RNG's
+# seed from, so each plan's fresh state sampler starts from a known state.
+_OMPL_SET_SEED = "_ZN4ompl3RNG7setSeedEm"
+
+
+@functools.cache
+def _native_seeders() -> tuple:
+    """libc's ``srand`` (pinocchio's random IK restarts draw from ``std::rand``) and OMPL's
+    ``RNG::setSeed`` (RRTConnect's samples), from the libraries mplib loaded."""
+    import mplib
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    libs = sorted((Path(mplib.__file__).parent.parent / "mplib.libs").glob("libompl-*.so*"))
+    try:
+        set_seed = getattr(ctypes.CDLL(str(libs[0])), _OMPL_SET_SEED)
+    except (IndexError, OSError, AttributeError) as e:
+        raise RuntimeError(
+            f"cannot seed OMPL: no {_OMPL_SET_SEED} in mplib's bundled libompl ({libs or 'not found'}: {e}); "
+            "the planner is written for mplib 0.1.1 (pinned in pyproject.toml), reinstall it with `make setup`"
+        ) from e
+    set_seed.argtypes, set_seed.restype = [ctypes.c_ulong], None
+    libc.srand.argtypes, libc.srand.restype = [ctypes.c_uint], None
+    return libc.srand, set_seed
+
+
+def seed_planning_rngs(seed: int) -> None:
+    """Seed the native random number generators mplib's planning draws from: the random
+    restarts of its IK (``std::rand``) and OMPL's RRTConnect. mplib 0.1.1 exposes neither,
+    so without this a plan depends on what the process planned before and on the clock."""
+    srand, ompl_set_seed = _native_seeders()
+    s = int(seed) % (2**31 - 1) + 1  # OMPL ignores a seed of 0
+    srand(s)
+    ompl_set_seed(s)
+
+
 class Planner:
     """Thin wrapper of ManiSkill's xArm6 mplib solver that plans without stepping."""
 
@@ -82,6 +121,18 @@ class Planner:
         )
         self.mp = self.solver.planner
         self.dt = env.task.control_timestep
+        self._episode: tuple | None = None  # (episode seed, reset count) the call index counts in
+        self._calls = 0
+
+    def _seed(self) -> None:
+        """Seed IK and RRT (:func:`seed_planning_rngs`) from the environment's episode seed and
+        the index of this randomised call within the episode, so that a plan is a function of
+        the episode and the calls before it in that episode, never of earlier episodes."""
+        episode = (self.env.episode_seed, self.env.resets)
+        if episode != self._episode:
+            self._episode, self._calls = episode, 0
+        seed_planning_rngs(int(np.random.SeedSequence([episode[0] or 0, self._calls]).generate_state(1)[0]))
+        self._calls += 1
 
     # ----------------------------------------------------------------- plans
     def _current(self) -> np.ndarray:
@@ -107,7 +158,9 @@ class Planner:
     def reachable(self, pose: sapien.Pose) -> bool:
         """Whether IK finds a collision-free configuration for a TCP pose."""
         target = self.mp.transform_goal_to_wrt_base(np.concatenate([pose.p, pose.q]))
-        status, _ = self.mp.IK(target, self._current(), n_init_qpos=10)
+        current = self._current()
+        self._seed()
+        status, _ = self.mp.IK(target, current, n_init_qpos=10)
         return status == "Success"
 
     def plan_pose(self, pose: sapien.Pose, straight: bool = True) -> np.ndarray:
@@ -147,6 +200,7 @@ class Planner:
         to the equivalent nearest the current configuration (``nearest_turn``), and the
         solutions are tried one at a time in order of their joint distance from it.
         """
+        self._seed()
         status, solutions = self.mp.IK(self.mp.transform_goal_to_wrt_base(target), current.copy())
         if status != "Success":
             return {"status": status}
@@ -154,6 +208,7 @@ class Planner:
         goals = ik_goals_nearest_first([np.asarray(s, dtype=np.float64) for s in solutions], current, limits)
         res: dict = {"status": "IK Failed! no solution"}
         for goal in goals[:MAX_RRT_GOALS]:
+            self._seed()
             res = _safe(self.mp.plan_qpos_to_qpos, [goal], current.copy(), time_step=self.dt, planning_time=1)
             if _usable(res):
                 return res
@@ -161,7 +216,9 @@ class Planner:
 
     def plan_qpos(self, q_goal: np.ndarray) -> np.ndarray:
         goal = [np.asarray(q_goal[:ARM_DOF], dtype=np.float64)]
-        res = _safe(self.mp.plan_qpos_to_qpos, goal, self._current(), time_step=self.dt, planning_time=1)
+        current = self._current()
+        self._seed()
+        res = _safe(self.mp.plan_qpos_to_qpos, goal, current, time_step=self.dt, planning_time=1)
         if not _usable(res):
             raise PlanningError(f"no joint-space path to q={np.round(q_goal[:ARM_DOF], 3)}: {_status(res)}")
         return res["position"]
