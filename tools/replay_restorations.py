@@ -7,8 +7,13 @@ poses and what is held before it, and the outcome after it (ok, placement error,
 where the cube ended up); then the episode's success and each recovery's sets and result.
 Session 43 found the realignment order and planner bugs with it (docs/results.md).
 
+With ``--check`` it then compares the replay with the store's own record of the episode
+(success, steps, recovery motion, restored objects, and per recovery its trigger, anchor,
+rejoin, restored subset and outcome), prints what differs, and exits 1 if anything does:
+an episode is a function of its manifest line (session 44 seeded the planner).
+
     .venv/bin/python tools/replay_restorations.py results/core_s33_pairs_s42 place-pull/deep/2014 \
-        [--bank BANK.npz]
+        [--bank BANK.npz] [--check]
 """
 
 from __future__ import annotations
@@ -35,16 +40,41 @@ def manifest_line(store: Path, key: str) -> tuple[dict, str | None]:
     return hits[0], header.get("bank")
 
 
-def main(argv=None) -> None:
+EPISODE_FIELDS = ("valid", "success", "steps", "recovery_steps", "n_restored", "n_recoveries", "first_trigger_step")
+RECOVERY_FIELDS = ("trigger_step", "anchor_step", "anchor_kind", "rollout_ticks", "rejoin_offset", "restore", "result",
+                   "physical_steps")
+
+
+def stored_record(store: Path, episode_id: str) -> dict:
+    """The store's last record of ``episode_id`` (episodes.jsonl)."""
+    path = store / "episodes.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    hits = [r for r in rows if r.get("episode_id") == episode_id]
+    if not hits:
+        raise SystemExit(f"{path} holds no record of {episode_id}: nothing to --check against")
+    return hits[-1]
+
+
+def differences(stored: dict, replayed: dict) -> list[str]:
+    """What a replayed episode record does differently from the stored one (empty: the same)."""
+    out = [f"{k}: stored {stored.get(k)!r}, replayed {replayed.get(k)!r}" for k in EPISODE_FIELDS
+           if stored.get(k) != replayed.get(k)]
+    for i, (a, b) in enumerate(zip(stored.get("recoveries", []), replayed.get("recoveries", []))):
+        out += [f"recovery {i} {k}: stored {a.get(k)!r}, replayed {b.get(k)!r}" for k in RECOVERY_FIELDS if a.get(k) != b.get(k)]
+    return out
+
+
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("store", type=Path, help="eval store (folder with manifest.jsonl)")
     ap.add_argument("key", help="part of the episode id, e.g. place-pull/deep/2014")
     ap.add_argument("--bank", help="detection bank of recovery methods (default: the one the manifest names)")
+    ap.add_argument("--check", action="store_true", help="compare with the store's record; exit 1 if they differ")
     args = ap.parse_args(argv)
     line, bank = manifest_line(args.store, args.key)
     bank = args.bank or bank
 
-    from corevla.bench.runner import EpisodeWorker
+    from corevla.bench.runner import EpisodeWorker, worker_setup
     from corevla.envs.langswitch.primitives import Primitives
 
     place = Primitives.pick_and_place
@@ -58,6 +88,7 @@ def main(argv=None) -> None:
         return r
 
     Primitives.pick_and_place = logged
+    worker_setup()  # one torch thread, as the eval's workers: the episode depends on it
     worker = EpisodeWorker()
     try:
         rec = worker.run({"kind": "episode", "line": line, "bank": bank})
@@ -67,6 +98,13 @@ def main(argv=None) -> None:
     for x in rec.get("recoveries", []):
         print(f"  recovery at step {x['trigger_step']}: anchor {x['anchor_kind']}@{x['anchor_step']}, displaced {x['displaced']}, "
               f"restore {x['restore']}, result {x['result']}")
+    if args.check:
+        diff = differences(stored_record(args.store, line["id"]), rec)
+        print(f"check against {args.store / 'episodes.jsonl'}: " + ("the same" if not diff else f"{len(diff)} differences"))
+        for d in diff:
+            print(f"  {d}")
+        return 1 if diff else 0
+    return 0
 
 
 if __name__ == "__main__":

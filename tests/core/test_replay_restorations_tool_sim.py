@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tools"))
-from replay_restorations import manifest_line  # noqa: E402
+from replay_restorations import differences, manifest_line, stored_record  # noqa: E402
 
 pytestmark = pytest.mark.sim
 STORE = ROOT / "results" / "core_s33_pairs_s42"
@@ -32,3 +32,15 @@ def test_replay_logs_each_restoration_target_and_outcome():
     assert all(len(t[1].split(",")) == 3 for t in targets)
     assert re.search(r"place-push/shallow/2000: success=(True|False) steps=\d+", run.stdout)
     assert "recovery at step" in run.stdout
+
+
+def test_check_lists_what_a_replay_does_differently_from_the_stored_record():
+    stored = stored_record(STORE, "langswitch/checkpoints/minivla_s33_robotface250/core/place-push/shallow/2000")
+    assert stored["recoveries"] and differences(stored, stored) == []
+    replayed = {**stored, "steps": stored["steps"] + 3,
+                "recoveries": [{**stored["recoveries"][0], "restore": ["red"]}] + stored["recoveries"][1:]}
+    diff = differences(stored, replayed)
+    assert diff == [f"steps: stored {stored['steps']!r}, replayed {stored['steps'] + 3!r}",
+                    f"recovery 0 restore: stored {stored['recoveries'][0]['restore']!r}, replayed ['red']"]
+    with pytest.raises(SystemExit, match="no record"):
+        stored_record(STORE, "langswitch/nothing/2000")

@@ -243,7 +243,9 @@ def _probe_spec(c: Candidate):
     return EpisodeSpec(c.seed, c.task, c.timing, old, new, c.switch_tick, cap)
 
 
-def _worker_setup() -> None:
+def worker_setup() -> None:
+    """One torch thread, as in every eval worker: a policy's floating-point results, and so
+    an episode, depend on the thread count (run this before an EpisodeWorker in-process)."""
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
 
@@ -263,7 +265,7 @@ def _die_with_parent(parent_pid: int) -> None:
 def _local_worker_main(wid: int, inbox, outbox, policy_server: str | None, parent_pid: int) -> None:
     _die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops the workers
-    _worker_setup()
+    worker_setup()
     worker = EpisodeWorker(policy_server)
     while True:
         try:
@@ -385,7 +387,7 @@ class RayEpisodeActor:
     """:class:`EpisodeWorker` as a Ray actor."""
 
     def __init__(self, policy_server: str | None = None):
-        _worker_setup()
+        worker_setup()
         self.worker = EpisodeWorker(policy_server)
 
     def pid(self) -> int:
