@@ -19,7 +19,6 @@ an episode is a function of its manifest line (session 44 seeded the planner).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -28,16 +27,17 @@ import numpy as np
 
 def manifest_line(store: Path, key: str) -> tuple[dict, str | None]:
     """The episode line whose id contains ``key``, and the bank the manifest's header names."""
-    path = store / "manifest.jsonl"
-    if not path.is_file():
-        raise SystemExit(f"{path} not found: pass an eval store (a folder with manifest.jsonl)")
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    header = next((r for r in rows if "id" not in r), {})
-    hits = [r for r in rows if key in r.get("id", "")]
+    from corevla.bench.manifest import Manifest, ManifestError
+
+    try:
+        manifest = Manifest.read(store / "manifest.jsonl")
+    except ManifestError as e:
+        raise SystemExit(f"{e} (pass an eval store: a folder with manifest.jsonl)") from None
+    hits = [e for e in manifest.episodes if key in e.id]
     if len(hits) != 1:
         raise SystemExit(f"{len(hits)} manifest lines of {store} have an id containing {key!r}; "
                          "give TASK/TIMING/SEED, e.g. place-pull/deep/2014")
-    return hits[0], header.get("bank")
+    return hits[0].to_json(), manifest.header.get("bank")
 
 
 EPISODE_FIELDS = ("valid", "success", "steps", "recovery_steps", "n_restored", "n_recoveries", "first_trigger_step")
@@ -46,13 +46,14 @@ RECOVERY_FIELDS = ("trigger_step", "anchor_step", "anchor_kind", "rollout_ticks"
 
 
 def stored_record(store: Path, episode_id: str) -> dict:
-    """The store's last record of ``episode_id`` (episodes.jsonl)."""
-    path = store / "episodes.jsonl"
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
-    hits = [r for r in rows if r.get("episode_id") == episode_id]
-    if not hits:
-        raise SystemExit(f"{path} holds no record of {episode_id}: nothing to --check against")
-    return hits[-1]
+    """The store's good record of ``episode_id`` (``ResultStore.scan``: checksummed, the
+    first of duplicates, corrupt or foreign lines left out)."""
+    from corevla.bench.store import ResultStore
+
+    good, _ = ResultStore(store / "episodes.jsonl").scan()
+    if episode_id not in good:
+        raise SystemExit(f"{store / 'episodes.jsonl'} holds no record of {episode_id} that passes its checks: nothing to --check against")
+    return good[episode_id]
 
 
 def differences(stored: dict, replayed: dict) -> list[str]:

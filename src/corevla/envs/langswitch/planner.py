@@ -158,9 +158,8 @@ class Planner:
     def reachable(self, pose: sapien.Pose) -> bool:
         """Whether IK finds a collision-free configuration for a TCP pose."""
         target = self.mp.transform_goal_to_wrt_base(np.concatenate([pose.p, pose.q]))
-        current = self._current()
         self._seed()
-        status, _ = self.mp.IK(target, current, n_init_qpos=10)
+        status, _ = self.mp.IK(target, self._current(), n_init_qpos=10)
         return status == "Success"
 
     def plan_pose(self, pose: sapien.Pose, straight: bool = True) -> np.ndarray:
@@ -216,9 +215,8 @@ class Planner:
 
     def plan_qpos(self, q_goal: np.ndarray) -> np.ndarray:
         goal = [np.asarray(q_goal[:ARM_DOF], dtype=np.float64)]
-        current = self._current()
         self._seed()
-        res = _safe(self.mp.plan_qpos_to_qpos, goal, current, time_step=self.dt, planning_time=1)
+        res = _safe(self.mp.plan_qpos_to_qpos, goal, self._current(), time_step=self.dt, planning_time=1)
         if not _usable(res):
             raise PlanningError(f"no joint-space path to q={np.round(q_goal[:ARM_DOF], 3)}: {_status(res)}")
         return res["position"]
