@@ -104,6 +104,21 @@ def cmd_report(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(a: argparse.Namespace) -> int:
+    from corevla.bench.compare import CompareError, compare_runs, write_comparison
+
+    try:
+        c = compare_runs(Path(a.a), Path(a.b))
+    except (CompareError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(c.table().markdown())
+    if a.out:
+        write_comparison(c, Path(a.out))
+        print(f"written to {a.out}/compare.md, compare.csv and differences.csv")
+    return 1 if a.fail_on_difference and not c.identical else 0
+
+
 def cmd_mincomp(a: argparse.Namespace) -> int:
     from corevla.bench.mincomp import from_run, measure_min_completion
 
@@ -217,6 +232,14 @@ def main(argv: list[str] | None = None) -> int:
     rp.add_argument("--out", default=None, help="report folder (default: DIR/report of the first DIR)")
     rp.add_argument("--title", default="LangSwitch evaluation")
     rp.set_defaults(fn=cmd_report)
+
+    cp = sub.add_parser("compare", help="two evaluation folders episode by episode: did a rerun reproduce?")
+    cp.add_argument("a", help="folder written by `corevla eval` (the reference)")
+    cp.add_argument("b", help="folder written by `corevla eval` (compared against A)")
+    cp.add_argument("--out", default=None, help="also write compare.md, compare.csv and differences.csv here")
+    cp.add_argument("--fail-on-difference", action="store_true",
+                    help="exit 1 when a matched episode differs or an episode is in one folder only")
+    cp.set_defaults(fn=cmd_compare)
 
     m = sub.add_parser("mincomp", help="measure minimum completion times M_A of a policy")
     m.add_argument("--policy", default="expert")

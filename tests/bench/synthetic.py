@@ -13,8 +13,10 @@ ALL_CELLS = [Cell(s, None) for s in SKILLS] + [Cell(p.name, t) for p in PAIRS fo
 SUCCESS_P = {"bare": 0.25, "core": 0.9, "episode-reset": 0.8, "core-no-subset": 0.85}
 
 
-def write_synthetic_run(out: Path, policy: str, methods: list[str], episodes: int, seed: int, videos: int = 0) -> Path:
-    m = build_manifest(policy, methods, ALL_CELLS, episodes, m_a=load_min_completion("expert"), validity="static")
+def write_synthetic_run(out: Path, policy: str, methods: list[str], episodes: int, seed: int, videos: int = 0,
+                        seed_start: int = 0) -> Path:
+    m = build_manifest(policy, methods, ALL_CELLS, episodes, m_a=load_min_completion("expert"), validity="static",
+                       seed_start=seed_start)
     m.write(out / "manifest.jsonl")
     store = ResultStore(out / "episodes.jsonl", m)
     rng = np.random.default_rng(seed)
