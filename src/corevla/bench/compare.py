@@ -130,6 +130,11 @@ def _load(d: Path) -> tuple[dict[tuple, dict], list[str]]:
     return recs, problems
 
 
+def _label(d: Path, recs: dict[tuple, dict]) -> str:
+    """The folder and the method / policy of its records, e.g. ``runs/a (core / pi0)``."""
+    return f"{d} ({', '.join(sorted({r['method'] + ' / ' + r['policy'] for r in recs.values()}))})"
+
+
 def compare_runs(dir_a: Path, dir_b: Path) -> Comparison:
     """Compare the records of two ``corevla eval`` folders episode by episode."""
     a, prob_a = _load(Path(dir_a))
@@ -158,9 +163,8 @@ def compare_runs(dir_a: Path, dir_b: Path) -> Comparison:
         cells["Switch (all pairs)"] = switch
     if noswitch.matched:
         cells["No-Switch (all skills)"] = noswitch
-    label = lambda d, recs: f"{d} ({', '.join(sorted({r['method'] + ' / ' + r['policy'] for r in recs.values()}))})"  # noqa: E731
     notes = [f"store problems (records not used): {'; '.join(prob_a + prob_b)}"] if prob_a or prob_b else []
-    return Comparison(label(dir_a, a), label(dir_b, b), cells, diffs,
+    return Comparison(_label(dir_a, a), _label(dir_b, b), cells, diffs,
                       only_a=len(set(a) - set(b)), only_b=len(set(b) - set(a)), notes=notes)
 
 
