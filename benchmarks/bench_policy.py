@@ -31,6 +31,8 @@ import time
 import numpy as np
 import torch
 
+from corevla.runtime import cpu_capability, pin_cpu_isa
+
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -43,6 +45,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.euler_steps and (not args.ckpt or min(args.euler_steps) < 1):
         ap.error("--euler-steps needs --ckpt and positive step counts")
+    pin_cpu_isa()  # the kernels every eval worker runs (COREVLA_NATIVE_ISA=1: PyTorch's own choice)
     torch.set_num_threads(args.threads)
     for steps in args.euler_steps or [None]:
         time_policy(args, steps)
@@ -102,7 +105,7 @@ def time_policy(args, euler_steps: int | None) -> None:
     med = statistics.median
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"policy {meta.name}  images {len(meta.image_keys)}x{h}x{w}  H={meta.chunk_length}  "
-          f"euler_steps={policy.cfg.euler_steps}  torch threads={torch.get_num_threads()}  "
+          f"euler_steps={policy.cfg.euler_steps}  torch threads={torch.get_num_threads()}  kernels {cpu_capability()}  "
           f"load average {load:.2f} on {os.cpu_count()} cores")
     print(f"K=1: median {med(w1):.1f} ms wall (p90 {np.percentile(w1, 90):.1f}), {med(c1):.1f} ms CPU   target <= 50 ms")
     print(f"K=8: median {med(w8):.1f} ms wall (p90 {np.percentile(w8, 90):.1f}), {med(c8):.1f} ms CPU")

@@ -8,6 +8,9 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # the eval workers' kernels, before the first torch operation
 
 try:
     import torch

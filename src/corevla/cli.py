@@ -189,6 +189,9 @@ PASSTHROUGH = {"train": cmd_train, "serve": cmd_serve}
 
 
 def main(argv: list[str] | None = None) -> int:
+    from corevla.runtime import pin_cpu_isa
+
+    pin_cpu_isa()  # before any torch operation: episodes repeat on every x86-64 CPU
     p = argparse.ArgumentParser(prog="corevla", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
 

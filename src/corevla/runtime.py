@@ -7,6 +7,9 @@ It only fills in environment variables that are not already set:
 - ``MS_ASSET_DIR``: a folder whose ``data/robots/xarm6`` holds the xArm6 robot files
   (``tools/setup_assets.sh`` links them there).
 
+Floating-point kernels: :func:`pin_cpu_isa` holds PyTorch's CPU kernels to AVX2, so that an
+episode repeats bit for bit on any x86-64 machine, not only on one of the same CPU.
+
 Worker pools: :func:`guarded_worker_init` / :func:`raise_worker_error` carry a worker's
 start-up error to the first job (``multiprocessing.Pool`` restarts a worker whose
 initializer raises, endlessly: the run would hang instead of failing).
@@ -40,6 +43,35 @@ def prepare_simulator() -> None:
             "data/robots/xarm6 (ManiSkill-XArm6 v0.1.1)."
         )
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+# PyTorch picks its CPU kernels by what the processor offers: ATen's vectorised operations
+# (softmax, layer norm, GELU, reductions), MKL's matrix products and oneDNN's convolutions.
+# AVX-512 and AVX2 kernels add in other orders, and an episode is a chaotic function of the
+# policy's last bits: on an AVX-512 machine 45 of 57 Pk->Pk CoRe episodes took other step
+# counts than the store recorded on an AVX2 one (docs/results.md, session 45). Held to AVX2
+# (every x86-64 CPU since 2013 has it), the replay repeated the store exactly. ATen's kernels
+# were the ones that mattered there; MKL and oneDNN are held too, for CPUs where they
+# choose AVX-512 themselves. Each is read when torch first uses it, so this must run before
+# the process's first torch operation.
+PORTABLE_ISA = (("ATEN_CPU_CAPABILITY", "avx2"), ("MKL_ENABLE_INSTRUCTIONS", "AVX2"), ("ONEDNN_MAX_CPU_ISA", "AVX2"))
+
+
+def pin_cpu_isa() -> None:
+    """Hold PyTorch's CPU kernels to AVX2 (:data:`PORTABLE_ISA`; a variable already set is
+    kept). ``COREVLA_NATIVE_ISA=1`` leaves the choice to PyTorch: faster on AVX-512 machines,
+    but episodes then differ from runs on other CPUs. Idempotent."""
+    if os.environ.get("COREVLA_NATIVE_ISA", "0") == "1":
+        return
+    for name, value in PORTABLE_ISA:
+        os.environ.setdefault(name, value)
+
+
+def cpu_capability() -> str:
+    """The kernel set PyTorch's ATen uses in this process, e.g. ``AVX2`` or ``AVX512``."""
+    import torch
+
+    return str(torch.backends.cpu.get_cpu_capability())
 
 
 def xarm6_dir() -> Path:

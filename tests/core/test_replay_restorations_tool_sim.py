@@ -44,3 +44,15 @@ def test_check_lists_what_a_replay_does_differently_from_the_stored_record():
                     f"recovery 0 restore: stored {stored['recoveries'][0]['restore']!r}, replayed ['red']"]
     with pytest.raises(SystemExit, match="no record"):
         stored_record(STORE, "langswitch/nothing/2000")
+
+
+def test_a_replay_repeats_the_store_of_another_cpu():
+    """Session 44's store was run on an AVX2-only VM. On an AVX-512 one, PyTorch's own kernels
+    replay this episode in 307 steps instead of 314 (docs/results.md, session 45); with the
+    kernels held to AVX2 (``runtime.pin_cpu_isa``, which every eval worker calls) the replay is
+    the stored record, step for step, on either CPU."""
+    run = subprocess.run([sys.executable, str(ROOT / "tools" / "replay_restorations.py"),
+                          str(ROOT / "results" / "core_s33_pairs_s44"), "pick-pick/deep/2001", "--check"],
+                         capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert "the same" in run.stdout

@@ -47,6 +47,7 @@ from corevla.bench.manifest import (
 )
 from corevla.bench.store import ResultStore, StoreError  # noqa: F401  (re-exported)
 from corevla.config import CoReConfig
+from corevla.runtime import PORTABLE_ISA, cpu_capability, pin_cpu_isa
 
 BACKENDS = ("local", "ray")
 MAX_CRASHES_PER_TASK = 2
@@ -171,7 +172,8 @@ class EpisodeWorker:
                 rec["samples"] = ctl.samples
             if rec["policy"] != ep.policy:  # e.g. a checkpoint folder whose policy calls itself "pi0"
                 rec["policy_name"], rec["policy"] = rec["policy"], ep.policy
-            rec.update(episode_id=ep.id, policy_seed=ep.policy_seed, config_hash=ep.config_hash, camera_size=ep.camera_size)
+            rec.update(episode_id=ep.id, policy_seed=ep.policy_seed, config_hash=ep.config_hash, camera_size=ep.camera_size,
+                       cpu_capability=cpu_capability())
             return json_safe(rec)
         if task["kind"] == "probe":
             c = Candidate(**task["candidate"])
@@ -244,9 +246,11 @@ def _probe_spec(c: Candidate):
 
 
 def worker_setup() -> None:
-    """One torch thread, as in every eval worker: a policy's floating-point results, and so
-    an episode, depend on the thread count (run this before an EpisodeWorker in-process)."""
+    """One torch thread and AVX2 kernels (:func:`corevla.runtime.pin_cpu_isa`), as in every
+    eval worker: a policy's floating-point results, and so an episode, depend on both (run
+    this before an EpisodeWorker in-process, before any torch operation)."""
     os.environ["OMP_NUM_THREADS"] = "1"
+    pin_cpu_isa()
     import torch
 
     torch.set_num_threads(1)
@@ -421,7 +425,8 @@ class RayPool:
             raise RuntimeError(f"--backend ray needs Ray: `.venv/bin/pip install ray=={RAY_VERSION}`") from None
         self.ray = ray
         if not ray.is_initialized():
-            env_vars = {k: os.environ[k] for k in ("VK_ICD_FILENAMES", "MS_ASSET_DIR", "COREVLA_CACHE") if k in os.environ}
+            passed = ("VK_ICD_FILENAMES", "MS_ASSET_DIR", "COREVLA_CACHE", "COREVLA_NATIVE_ISA") + tuple(n for n, _ in PORTABLE_ISA)
+            env_vars = {k: os.environ[k] for k in passed if k in os.environ}
             env_vars.update(OMP_NUM_THREADS="1", MS_SKIP_ASSET_DOWNLOAD_PROMPT="1")
             kw = dict(include_dashboard=False, logging_level="warning", log_to_driver=False,
                       runtime_env={"env_vars": env_vars})  # fmt: skip

@@ -1,0 +1,47 @@
+"""runtime.pin_cpu_isa: PyTorch's CPU kernels held to AVX2 unless told otherwise."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from corevla.runtime import PORTABLE_ISA
+
+PROBE = (
+    "import json, os; from corevla.runtime import pin_cpu_isa, cpu_capability; pin_cpu_isa(); "
+    "print(json.dumps(dict(cap=cpu_capability(), env={k: os.environ.get(k) for k in %r})))"
+    % [n for n, _ in PORTABLE_ISA]
+)
+
+
+def _probe(**env) -> dict:
+    clean = {k: v for k, v in os.environ.items() if k not in dict(PORTABLE_ISA) and k != "COREVLA_NATIVE_ISA"}
+    out = subprocess.run([sys.executable, "-c", PROBE], env={**clean, **env}, capture_output=True, text=True,
+                         timeout=120, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _native() -> str:
+    out = subprocess.run([sys.executable, "-c", "import torch; print(torch.backends.cpu.get_cpu_capability())"],
+                         env={k: v for k, v in os.environ.items() if k not in dict(PORTABLE_ISA)},
+                         capture_output=True, text=True, timeout=120, check=True)
+    return out.stdout.strip()
+
+
+def test_kernels_are_held_to_avx2_in_a_fresh_process():
+    if _native() not in ("AVX2", "AVX512"):
+        pytest.skip(f"this CPU's PyTorch kernels are {_native()}, not x86-64 AVX2 or better")
+    got = _probe()
+    assert got["cap"] == "AVX2"
+    assert got["env"] == dict(PORTABLE_ISA)
+
+
+def test_native_isa_and_a_variable_already_set_are_left_alone():
+    native = _probe(COREVLA_NATIVE_ISA="1")
+    assert native["env"] == {n: None for n, _ in PORTABLE_ISA}
+    assert native["cap"] == _native()
+    kept = _probe(ATEN_CPU_CAPABILITY="default")
+    assert kept["env"]["ATEN_CPU_CAPABILITY"] == "default" and kept["cap"] == "DEFAULT"
+    assert kept["env"]["MKL_ENABLE_INSTRUCTIONS"] == "AVX2"
