@@ -48,9 +48,10 @@ def prepare_simulator() -> None:
 # PyTorch picks its CPU kernels by what the processor offers: ATen's vectorised operations
 # (softmax, layer norm, GELU, reductions), MKL's matrix products and oneDNN's convolutions.
 # AVX-512 and AVX2 kernels add in other orders, and an episode is a chaotic function of the
-# policy's last bits: on an AVX-512 machine 45 of 57 Pk->Pk CoRe episodes took other step
-# counts than the store recorded on an AVX2 one (docs/results.md, session 45). Held to AVX2
-# (every x86-64 CPU since 2013 has it), the replay repeated the store exactly. ATen's kernels
+# policy's last bits: on an AVX-512 machine 473 of 540 CoRe switch episodes took other step
+# counts than the store recorded on an AVX2 one, and 53 ended otherwise (docs/results.md,
+# session 45). Held to AVX2 (Intel CPUs since 2013, AMD since 2015; where a CPU lacks it,
+# each library falls back to what it has), a replay repeated the store exactly. ATen's kernels
 # were the ones that mattered there; MKL and oneDNN are held too, for CPUs where they
 # choose AVX-512 themselves. Each is read when torch first uses it, so this must run before
 # the process's first torch operation.
