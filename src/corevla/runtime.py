@@ -50,21 +50,34 @@ def prepare_simulator() -> None:
 # AVX-512 and AVX2 kernels add in other orders, and an episode is a chaotic function of the
 # policy's last bits: on an AVX-512 machine 473 of 540 CoRe switch episodes took other step
 # counts than the store recorded on an AVX2 one, and 53 ended otherwise (docs/results.md,
-# session 45). Held to AVX2 (Intel CPUs since 2013, AMD since 2015; where a CPU lacks it,
-# each library falls back to what it has), a replay repeated the store exactly. ATen's kernels
-# were the ones that mattered there; MKL and oneDNN are held too, for CPUs where they
-# choose AVX-512 themselves. Each is read when torch first uses it, so this must run before
-# the process's first torch operation.
+# session 45). Held to AVX2, a replay repeated the store exactly. ATen's kernels were the
+# ones that mattered there; MKL and oneDNN are held too, for CPUs where they choose AVX-512
+# themselves. Each is read when torch first uses it, so this must run before the process's
+# first torch operation.
 PORTABLE_ISA = (("ATEN_CPU_CAPABILITY", "avx2"), ("MKL_ENABLE_INSTRUCTIONS", "AVX2"), ("ONEDNN_MAX_CPU_ISA", "AVX2"))
 
 
-def pin_cpu_isa() -> None:
+def _has_avx2_fma(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this CPU has AVX2 and FMA (x86-64: Intel since 2013, AMD since 2015)."""
+    try:
+        with open(cpuinfo) as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "avx2" in flags and "fma" in flags
+
+
+def pin_cpu_isa(cpuinfo: str = "/proc/cpuinfo") -> None:
     """Hold PyTorch's CPU kernels to AVX2 (:data:`PORTABLE_ISA`; a variable already set is
-    kept). ``COREVLA_NATIVE_ISA=1`` leaves the choice to PyTorch: faster on AVX-512 machines,
-    but episodes then differ from runs on other CPUs. Idempotent."""
+    kept). MKL's and oneDNN's variables are upper bounds; ATen's is not (it would run AVX2
+    code on a CPU without it), so it is set only where the CPU has AVX2 and FMA.
+    ``COREVLA_NATIVE_ISA=1`` leaves the choice to PyTorch: faster on AVX-512 machines, but
+    episodes then differ from runs on other CPUs. Idempotent."""
     if os.environ.get("COREVLA_NATIVE_ISA", "0") == "1":
         return
     for name, value in PORTABLE_ISA:
+        if name == "ATEN_CPU_CAPABILITY" and not _has_avx2_fma(cpuinfo):
+            continue
         os.environ.setdefault(name, value)
 
 
