@@ -34,16 +34,26 @@ def test_kernels_are_held_to_avx2_in_a_fresh_process():
     if _native() not in ("AVX2", "AVX512"):
         pytest.skip(f"this CPU's PyTorch kernels are {_native()}, not x86-64 AVX2 or better")
     got = _probe()
-    assert got["cap"] == "AVX2"
+    assert got["cap"] == "torch AVX2, numpy AVX2"
     assert got["env"] == dict(PORTABLE_ISA)
+
+
+def test_this_test_process_runs_the_eval_workers_kernels():
+    """conftest.py pins before numpy and torch load: in-process simulator tests (the end-to-end
+    episode) run what `corevla eval`'s workers run."""
+    from corevla.runtime import cpu_capability
+
+    if _native() not in ("AVX2", "AVX512"):
+        pytest.skip(f"this CPU's PyTorch kernels are {_native()}, not x86-64 AVX2 or better")
+    assert cpu_capability() == "torch AVX2, numpy AVX2"
 
 
 def test_native_isa_and_a_variable_already_set_are_left_alone():
     native = _probe(COREVLA_NATIVE_ISA="1")
     assert native["env"] == {n: None for n, _ in PORTABLE_ISA}
-    assert native["cap"] == _native()
+    assert native["cap"].startswith(f"torch {_native()}, numpy ")
     kept = _probe(ATEN_CPU_CAPABILITY="default")
-    assert kept["env"]["ATEN_CPU_CAPABILITY"] == "default" and kept["cap"] == "DEFAULT"
+    assert kept["env"]["ATEN_CPU_CAPABILITY"] == "default" and kept["cap"] == "torch DEFAULT, numpy AVX2"
     assert kept["env"]["MKL_ENABLE_INSTRUCTIONS"] == "AVX2"
 
 

@@ -22,7 +22,10 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
+from corevla.runtime import pin_cpu_isa
+
+pin_cpu_isa()  # before numpy's import: the eval workers' kernels (worker_setup pins torch's too)
+import numpy as np  # noqa: E402
 
 
 def manifest_line(store: Path, key: str) -> tuple[dict, str | None]:

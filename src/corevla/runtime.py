@@ -7,8 +7,9 @@ It only fills in environment variables that are not already set:
 - ``MS_ASSET_DIR``: a folder whose ``data/robots/xarm6`` holds the xArm6 robot files
   (``tools/setup_assets.sh`` links them there).
 
-Floating-point kernels: :func:`pin_cpu_isa` holds PyTorch's CPU kernels to AVX2, so that an
-episode repeats bit for bit on any x86-64 machine, not only on one of the same CPU.
+Floating-point kernels: :func:`pin_cpu_isa` holds PyTorch's and numpy's CPU kernels to AVX2,
+so that an episode repeats bit for bit on any x86-64 machine with AVX2, not only on one of
+the same CPU.
 
 Worker pools: :func:`guarded_worker_init` / :func:`raise_worker_error` carry a worker's
 start-up error to the first job (``multiprocessing.Pool`` restarts a worker whose
@@ -45,16 +46,19 @@ def prepare_simulator() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-# PyTorch picks its CPU kernels by what the processor offers: ATen's vectorised operations
-# (softmax, layer norm, GELU, reductions), MKL's matrix products and oneDNN's convolutions.
-# AVX-512 and AVX2 kernels add in other orders, and an episode is a chaotic function of the
-# policy's last bits: on an AVX-512 machine 473 of 540 CoRe switch episodes took other step
-# counts than the store recorded on an AVX2 one, and 53 ended otherwise (docs/results.md,
-# session 45). Held to AVX2, a replay repeated the store exactly. ATen's kernels were the
-# ones that mattered there; MKL and oneDNN are held too, for CPUs where they choose AVX-512
-# themselves. Each is read when torch first uses it, so this must run before the process's
-# first torch operation.
-PORTABLE_ISA = (("ATEN_CPU_CAPABILITY", "avx2"), ("MKL_ENABLE_INSTRUCTIONS", "AVX2"), ("ONEDNN_MAX_CPU_ISA", "AVX2"))
+# Floating-point kernels are picked by what the processor offers: PyTorch's ATen operations
+# (softmax, layer norm, GELU, reductions), MKL's matrix products, oneDNN's convolutions and
+# numpy's vectorised functions (exp, sin, ...). AVX-512 and AVX2 kernels round and add
+# differently, and an episode is a chaotic function of those last bits: on an AVX-512
+# machine 473 of 540 CoRe switch episodes took other step counts than the store recorded on
+# an AVX2 one, and 53 ended otherwise (docs/results.md, session 45). With ATen held to AVX2
+# a replay repeated the store; one episode in 102 still differed until numpy was held too.
+# MKL and oneDNN are held as well, for CPUs where they choose AVX-512 themselves. Torch's
+# variables are read at its first use of each library, numpy's when numpy is imported: pin
+# before either.
+NUMPY_AVX512 = "AVX512F,AVX512CD,AVX512_KNL,AVX512_KNM,AVX512_SKX,AVX512_CLX,AVX512_CNL,AVX512_ICL"
+PORTABLE_ISA = (("ATEN_CPU_CAPABILITY", "avx2"), ("MKL_ENABLE_INSTRUCTIONS", "AVX2"), ("ONEDNN_MAX_CPU_ISA", "AVX2"),
+                ("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512))
 
 
 def _has_avx2_fma(cpuinfo: str = "/proc/cpuinfo") -> bool:
@@ -68,11 +72,13 @@ def _has_avx2_fma(cpuinfo: str = "/proc/cpuinfo") -> bool:
 
 
 def pin_cpu_isa(cpuinfo: str = "/proc/cpuinfo") -> None:
-    """Hold PyTorch's CPU kernels to AVX2 (:data:`PORTABLE_ISA`; a variable already set is
-    kept). MKL's and oneDNN's variables are upper bounds; ATen's is not (it would run AVX2
-    code on a CPU without it), so it is set only where the CPU has AVX2 and FMA.
-    ``COREVLA_NATIVE_ISA=1`` leaves the choice to PyTorch: faster on AVX-512 machines, but
-    episodes then differ from runs on other CPUs. Idempotent."""
+    """Hold the CPU kernels to AVX2 (:data:`PORTABLE_ISA`; a variable already set is kept).
+    MKL's and oneDNN's variables are upper bounds and numpy's disables what is there; ATen's
+    is not a bound (it would run AVX2 code on a CPU without it), so it is set only where the
+    CPU has AVX2 and FMA. ``COREVLA_NATIVE_ISA=1`` leaves the choice to the libraries: faster
+    on AVX-512 machines, but episodes then differ from runs on other CPUs. Idempotent; a
+    process that imported numpy before the first call keeps numpy's own choice
+    (:func:`cpu_capability` says which kernels run)."""
     if os.environ.get("COREVLA_NATIVE_ISA", "0") == "1":
         return
     for name, value in PORTABLE_ISA:
@@ -82,10 +88,13 @@ def pin_cpu_isa(cpuinfo: str = "/proc/cpuinfo") -> None:
 
 
 def cpu_capability() -> str:
-    """The kernel set PyTorch's ATen uses in this process, e.g. ``AVX2`` or ``AVX512``."""
+    """The kernels this process runs: ATen's set and numpy's widest dispatched feature in
+    use, e.g. ``torch AVX2, numpy AVX2`` (pinned) or ``torch AVX512, numpy AVX512_ICL``."""
     import torch
+    from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 
-    return str(torch.backends.cpu.get_cpu_capability())
+    used = [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
+    return f"torch {torch.backends.cpu.get_cpu_capability()}, numpy {used[-1] if used else 'baseline'}"
 
 
 def xarm6_dir() -> Path:

@@ -46,13 +46,15 @@ def test_check_lists_what_a_replay_does_differently_from_the_stored_record():
         stored_record(STORE, "langswitch/nothing/2000")
 
 
-def test_a_replay_repeats_the_store_of_another_cpu():
-    """Session 44's store was run on an AVX2-only VM. On an AVX-512 one, PyTorch's own kernels
-    replay this episode in 307 steps instead of 314 (docs/results.md, session 45); with the
-    kernels held to AVX2 (``runtime.pin_cpu_isa``, which every eval worker calls) the replay is
-    the stored record, step for step, on either CPU."""
+@pytest.mark.parametrize("key, native_steps", [("pick-pick/deep/2001", 307), ("push-push/shallow/2015", 133)])
+def test_a_replay_repeats_the_store_of_another_cpu(key, native_steps):
+    """Session 44's store was run on an AVX2-only VM. On an AVX-512 one, the libraries' own
+    kernels replay these episodes in ``native_steps`` steps instead of the stored 314 and 138:
+    the first differs through PyTorch's ATen kernels, the second through numpy's
+    (docs/results.md, session 45). With both held to AVX2 (``runtime.pin_cpu_isa``, which the
+    tool, the CLI and every eval worker call) the replay is the stored record, step for step."""
     run = subprocess.run([sys.executable, str(ROOT / "tools" / "replay_restorations.py"),
-                          str(ROOT / "results" / "core_s33_pairs_s44"), "pick-pick/deep/2001", "--check"],
+                          str(ROOT / "results" / "core_s33_pairs_s44"), key, "--check"],
                          capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
-    assert "the same" in run.stdout
+    assert "the same" in run.stdout and f"steps={native_steps}" not in run.stdout
