@@ -20,6 +20,9 @@ for _v in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS"):
 import argparse  # noqa: E402
 import time  # noqa: E402
 
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
 import numpy as np  # noqa: E402
 
 from corevla.config import CoReConfig  # noqa: E402

@@ -26,10 +26,13 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
+from corevla.runtime import pin_cpu_isa  # noqa: E402
 
-from corevla.detect import load_bank
-from corevla.detect.evaluate import (
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
+import numpy as np  # noqa: E402
+
+from corevla.detect import load_bank  # noqa: E402
+from corevla.detect.evaluate import (  # noqa: E402
     LabelledEpisode,
     compare_thresholds,
     format_comparison,

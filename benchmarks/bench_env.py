@@ -12,7 +12,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
+import numpy as np  # noqa: E402
 
 
 def main() -> None:

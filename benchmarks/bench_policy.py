@@ -28,10 +28,11 @@ import os
 import statistics
 import time
 
-import numpy as np
-import torch
-
 from corevla.runtime import cpu_capability, pin_cpu_isa
+
+pin_cpu_isa()  # before numpy's import and torch's first operation: the kernels every eval worker runs
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -45,7 +46,6 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.euler_steps and (not args.ckpt or min(args.euler_steps) < 1):
         ap.error("--euler-steps needs --ckpt and positive step counts")
-    pin_cpu_isa()  # the kernels every eval worker runs (COREVLA_NATIVE_ISA=1: PyTorch's own choice)
     torch.set_num_threads(args.threads)
     for steps in args.euler_steps or [None]:
         time_policy(args, steps)

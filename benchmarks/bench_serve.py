@@ -16,8 +16,11 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-from tqdm import tqdm
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = f"{ROOT}/tests/policy/toy_policy.py:make_policy"

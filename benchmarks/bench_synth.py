@@ -25,6 +25,9 @@ import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
 import numpy as np  # noqa: E402
 
 from corevla.synth import EgoCamera, HeldObject, Synthesizer  # noqa: E402

@@ -55,6 +55,9 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
 import numpy as np  # noqa: E402
 
 CAPTURE_EVERY = 8  # control steps between policy queries (minivla's executed_steps N)

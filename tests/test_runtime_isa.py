@@ -66,9 +66,9 @@ def test_aten_is_not_forced_to_avx2_on_a_cpu_without_it(tmp_path, monkeypatch):
     old = tmp_path / "cpuinfo"
     old.write_text("processor\t: 0\nflags\t\t: fpu sse sse2 ssse3 sse4_1 sse4_2 avx\n")
     pin_cpu_isa(str(old))
-    assert "ATEN_CPU_CAPABILITY" not in os.environ
+    assert "ATEN_CPU_CAPABILITY" not in os.environ and "OPENBLAS_CORETYPE" not in os.environ
     assert os.environ["MKL_ENABLE_INSTRUCTIONS"] == "AVX2" and os.environ["ONEDNN_MAX_CPU_ISA"] == "AVX2"
     new = tmp_path / "cpuinfo2"
     new.write_text("processor\t: 0\nflags\t\t: fpu sse sse2 avx fma avx2 avx512f\n")
     pin_cpu_isa(str(new))
-    assert os.environ["ATEN_CPU_CAPABILITY"] == "avx2"
+    assert os.environ["ATEN_CPU_CAPABILITY"] == "avx2" and os.environ["OPENBLAS_CORETYPE"] == "Haswell"

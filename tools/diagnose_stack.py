@@ -13,8 +13,11 @@ the pair / success.
 
 from __future__ import annotations
 
-import numpy as np
-from stack_cli import parse_args, write_jsonl
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
+import numpy as np  # noqa: E402
+from stack_cli import parse_args, write_jsonl  # noqa: E402
 
 
 def main(argv=None) -> None:

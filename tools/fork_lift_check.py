@@ -16,7 +16,10 @@ import argparse
 import glob
 import os
 
-import numpy as np
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
+import numpy as np  # noqa: E402
 
 
 def tcp_heights(states: np.ndarray, arm) -> np.ndarray:

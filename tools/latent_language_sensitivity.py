@@ -24,7 +24,10 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
+import numpy as np  # noqa: E402
 
 
 def _per_step(policy, obs, prompt: str, noise) -> np.ndarray:

@@ -20,8 +20,11 @@ import json
 from collections import defaultdict
 from multiprocessing import Pool
 
-import numpy as np
-from tqdm import tqdm
+from corevla.runtime import pin_cpu_isa  # noqa: E402
+
+pin_cpu_isa()  # before numpy's import: the kernels the eval workers run (runtime.pin_cpu_isa)
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 TOLERANCES = (0.005, 0.01, 0.02, 0.05)  # rad, per joint (and the gripper joint)
 _W: dict = {}

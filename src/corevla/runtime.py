@@ -53,12 +53,14 @@ def prepare_simulator() -> None:
 # machine 473 of 540 CoRe switch episodes took other step counts than the store recorded on
 # an AVX2 one, and 53 ended otherwise (docs/results.md, session 45). With ATen held to AVX2
 # a replay repeated the store; one episode in 102 still differed until numpy was held too.
-# MKL and oneDNN are held as well, for CPUs where they choose AVX-512 themselves. Torch's
-# variables are read at its first use of each library, numpy's when numpy is imported: pin
-# before either.
+# MKL, oneDNN and numpy's OpenBLAS (which picked its Haswell kernels on that AMD CPU by
+# itself, and picks SkylakeX ones on Intel AVX-512 CPUs) are held as well. Torch's variables
+# are read at its first use of each library, numpy's and OpenBLAS's when numpy is imported:
+# pin before either.
 NUMPY_AVX512 = "AVX512F,AVX512CD,AVX512_KNL,AVX512_KNM,AVX512_SKX,AVX512_CLX,AVX512_CNL,AVX512_ICL"
 PORTABLE_ISA = (("ATEN_CPU_CAPABILITY", "avx2"), ("MKL_ENABLE_INSTRUCTIONS", "AVX2"), ("ONEDNN_MAX_CPU_ISA", "AVX2"),
-                ("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512))
+                ("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512), ("OPENBLAS_CORETYPE", "Haswell"))
+NEEDS_AVX2 = ("ATEN_CPU_CAPABILITY", "OPENBLAS_CORETYPE")  # not upper bounds: they would run AVX2 code regardless
 
 
 def _has_avx2_fma(cpuinfo: str = "/proc/cpuinfo") -> bool:
@@ -74,15 +76,15 @@ def _has_avx2_fma(cpuinfo: str = "/proc/cpuinfo") -> bool:
 def pin_cpu_isa(cpuinfo: str = "/proc/cpuinfo") -> None:
     """Hold the CPU kernels to AVX2 (:data:`PORTABLE_ISA`; a variable already set is kept).
     MKL's and oneDNN's variables are upper bounds and numpy's disables what is there; ATen's
-    is not a bound (it would run AVX2 code on a CPU without it), so it is set only where the
-    CPU has AVX2 and FMA. ``COREVLA_NATIVE_ISA=1`` leaves the choice to the libraries: faster
+    and OpenBLAS's are not bounds (they would run AVX2 code on a CPU without it), so they are
+    set only where the CPU has AVX2 and FMA. ``COREVLA_NATIVE_ISA=1`` leaves the choice to the libraries: faster
     on AVX-512 machines, but episodes then differ from runs on other CPUs. Idempotent; a
     process that imported numpy before the first call keeps numpy's own choice
     (:func:`cpu_capability` says which kernels run)."""
     if os.environ.get("COREVLA_NATIVE_ISA", "0") == "1":
         return
     for name, value in PORTABLE_ISA:
-        if name == "ATEN_CPU_CAPABILITY" and not _has_avx2_fma(cpuinfo):
+        if name in NEEDS_AVX2 and not _has_avx2_fma(cpuinfo):
             continue
         os.environ.setdefault(name, value)
 
