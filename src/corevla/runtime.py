@@ -76,11 +76,11 @@ def _has_avx2_fma(cpuinfo: str = "/proc/cpuinfo") -> bool:
 def pin_cpu_isa(cpuinfo: str = "/proc/cpuinfo") -> None:
     """Hold the CPU kernels to AVX2 (:data:`PORTABLE_ISA`; a variable already set is kept).
     MKL's and oneDNN's variables are upper bounds and numpy's disables what is there; ATen's
-    and OpenBLAS's are not bounds (they would run AVX2 code on a CPU without it), so they are
-    set only where the CPU has AVX2 and FMA. ``COREVLA_NATIVE_ISA=1`` leaves the choice to the libraries: faster
-    on AVX-512 machines, but episodes then differ from runs on other CPUs. Idempotent; a
-    process that imported numpy before the first call keeps numpy's own choice
-    (:func:`cpu_capability` says which kernels run)."""
+    and OpenBLAS's are not bounds (they would run AVX2 code on a CPU without it), so they
+    are set only where the CPU has AVX2 and FMA. ``COREVLA_NATIVE_ISA=1`` leaves the choice
+    to the libraries: faster on some AVX-512 machines, but episodes then differ from runs on
+    other CPUs. Idempotent; a process that imported numpy before the first call keeps
+    numpy's own choice (:func:`cpu_capability` says which kernels run)."""
     if os.environ.get("COREVLA_NATIVE_ISA", "0") == "1":
         return
     for name, value in PORTABLE_ISA:

@@ -27,6 +27,16 @@ def test_sessions_43_and_44_core_stores_have_the_same_outcomes_and_18_step_diffe
     assert c.cells["Pc→Pc"].same_steps == 49 and c.cells["St→St"].same_steps == 53
 
 
+def test_session_45s_table_on_an_avx512_cpu_is_session_44s_episode_for_episode():
+    """Session 45 reran session 44's CoRe command on an AVX-512 VM: with the kernels held to AVX2
+    every episode is session 44's (AVX2 VM); with the libraries' own kernels 67 of 540 are."""
+    pinned = compare_runs(RESULTS / "core_s33_pairs_s44", RESULTS / "core_s33_pairs_s45_pinned")
+    assert pinned.identical and pinned.cells["Switch (all pairs)"].same_steps == 540
+    native = compare_runs(RESULTS / "core_s33_pairs_s44", RESULTS / "core_s33_pairs_s45_avx512")
+    sw = native.cells["Switch (all pairs)"]
+    assert (sw.same_outcome, sw.same_steps, sw.gained, sw.lost) == (487, 67, 24, 29)
+
+
 def test_a_run_against_itself_is_identical_and_the_cli_exit_code_says_so(synthetic_runs, tmp_path, capsys):
     a = synthetic_runs[1]
     c = compare_runs(a, a)
