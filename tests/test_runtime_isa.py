@@ -1,4 +1,4 @@
-"""runtime.pin_cpu_isa: PyTorch's CPU kernels held to AVX2 unless told otherwise."""
+"""runtime.pin_cpu_isa: PyTorch's and numpy's CPU kernels held to AVX2 unless told otherwise."""
 
 import json
 import os

@@ -18,6 +18,7 @@ initializer raises, endlessly: the run would hang instead of failing).
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -83,15 +84,17 @@ def pin_cpu_isa(cpuinfo: str = "/proc/cpuinfo") -> None:
     numpy's own choice (:func:`cpu_capability` says which kernels run)."""
     if os.environ.get("COREVLA_NATIVE_ISA", "0") == "1":
         return
+    avx2 = _has_avx2_fma(cpuinfo)
     for name, value in PORTABLE_ISA:
-        if name in NEEDS_AVX2 and not _has_avx2_fma(cpuinfo):
-            continue
-        os.environ.setdefault(name, value)
+        if avx2 or name not in NEEDS_AVX2:
+            os.environ.setdefault(name, value)
 
 
+@functools.cache
 def cpu_capability() -> str:
     """The kernels this process runs: ATen's set and numpy's widest dispatched feature in
-    use, e.g. ``torch AVX2, numpy AVX2`` (pinned) or ``torch AVX512, numpy AVX512_ICL``."""
+    use, e.g. ``torch AVX2, numpy AVX2`` (pinned) or ``torch AVX512, numpy AVX512_ICL``.
+    Fixed for the process once both libraries have chosen, so computed once."""
     import torch
     from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 
