@@ -4,10 +4,11 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
-from corevla.runtime import PORTABLE_ISA
+from corevla.runtime import PORTABLE_ISA, SERIAL_BLAS
 
 PROBE = (
     "import json, os; from corevla.runtime import pin_cpu_isa, cpu_capability; pin_cpu_isa(); "
@@ -72,3 +73,27 @@ def test_aten_is_not_forced_to_avx2_on_a_cpu_without_it(tmp_path, monkeypatch):
     new.write_text("processor\t: 0\nflags\t\t: fpu sse sse2 avx fma avx2 avx512f\n")
     pin_cpu_isa(str(new))
     assert os.environ["ATEN_CPU_CAPABILITY"] == "avx2" and os.environ["OPENBLAS_CORETYPE"] == "Haswell"
+
+
+BANK = Path(__file__).resolve().parents[1] / "checkpoints" / "minivla_s33_robotface250" / "bank.npz"
+SCORE_PROBE = (
+    "import sys; from corevla.runtime import pin_cpu_isa; pin_cpu_isa(); import hashlib, numpy as np; "
+    "from corevla.detect import Detector, load_bank; d = Detector(load_bank(sys.argv[1])); "
+    "h = np.random.default_rng(0).normal(0.0, 0.3, size=(8, 128)).astype(np.float32); "
+    "print({k: (repr(d.score(h, k)), hashlib.sha256(s.whiten.tobytes()).hexdigest()) for k, s in d.scorers.items()})"
+)
+
+
+@pytest.mark.parametrize("threads", ["1", "2"])
+def test_the_detector_score_does_not_depend_on_the_blas_threads_of_the_process(threads):
+    """s_t (Eq. 2) is one Cholesky, one inverse and one matrix-vector product in numpy's
+    OpenBLAS, whose thread count is read at numpy's import: an eval started from a manifest
+    and one started from cells (whose parent had set OMP_NUM_THREADS=1) scored differently
+    in the last bits until pin_cpu_isa held OpenBLAS to one thread (session 46)."""
+    def run(extra):
+        env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", *dict(SERIAL_BLAS))}
+        out = subprocess.run([sys.executable, "-c", SCORE_PROBE, str(BANK)], env={**env, **extra}, capture_output=True,
+                             text=True, timeout=120, check=True)
+        return out.stdout.strip()
+
+    assert run({"OMP_NUM_THREADS": threads}) == run({"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})

@@ -133,7 +133,8 @@ def cmd_mincomp(a: argparse.Namespace) -> int:
 def cmd_demo(a: argparse.Namespace) -> int:
     from corevla.bench.demo import run_demo
 
-    path = run_demo(Path(a.out), pair=a.pair, timing=a.timing, seed=a.seed, policy=a.policy, bank=a.bank)
+    path = run_demo(Path(a.out), pair=a.pair, timing=a.timing, seed=a.seed, policy=a.policy, bank=a.bank,
+                    policy_server=a.policy_server)
     print(f"demo report written to {path} (video: {path.parent / 'side_by_side.mp4'})")
     return 0
 
@@ -197,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
 
     e = sub.add_parser("eval", help="evaluate a policy on LangSwitch")
     e.add_argument("--bench", default="langswitch")
-    e.add_argument("--policy", default="expert")
+    e.add_argument("--policy", default="expert",
+                   help="expert, a registered name, a checkpoint, module:factory, or ws://HOST:PORT of `corevla serve`")
     e.add_argument("--method", default="bare", help="comma list; all methods share the manifest's seeds (e.g. bare,core)")
     e.add_argument("--skills", default=None, help="comma list of skills (No-Switch cells, or filter pairs by old skill)")
     e.add_argument("--pairs", default=None, help="'all' or comma list like pick-push,stack-stack")
@@ -217,7 +219,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--workers", type=int, default=1, help="worker processes / Ray actors (torch threads = 1 each)")
     e.add_argument("--backend", choices=["local", "ray"], default="local")
     e.add_argument("--address", default=None, help="Ray cluster address (default: start one on this machine)")
-    e.add_argument("--policy-server", default=None, help="ws://host:port of a shared `corevla serve` (bare method)")
+    e.add_argument("--policy-server", default=None,
+                   help="ws://host:port of a shared `corevla serve`: every method queries it, and --policy only names "
+                        "the records (and the checkpoint folder whose bank.npz is the default --bank)")
     e.add_argument("--bank", default=None, help="detection bank (.npz from `corevla calibrate`) of the recovery methods")
     e.add_argument("--record-latents", type=int, default=0, metavar="K",
                    help="bare method: query K samples (executing sample 0) and save every query's suffix latents "
@@ -265,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--seed", type=int, default=DEMO_SEED)
     d.add_argument("--policy", default="minivla")
     d.add_argument("--bank", default=None, help="detection bank (default: the one shipped with the bundled policy)")
+    d.add_argument("--policy-server", default=None,
+                   help="ws://host:port of `corevla serve`: query it; --policy then names the policy whose M_A sets "
+                        "the switch tick (and whose bank.npz is the default --bank)")
     d.set_defaults(fn=cmd_demo)
 
     r = sub.add_parser("data", help="record scripted-expert demonstrations (LeRobot v3 dataset)")
@@ -302,7 +309,8 @@ def main(argv: list[str] | None = None) -> int:
 
     c = sub.add_parser("calibrate", help="fit a detection bank from successful rollouts of a policy")
     c.add_argument("--bench", default="langswitch")
-    c.add_argument("--policy", required=True)
+    c.add_argument("--policy", required=True,
+                   help="a registered name, a checkpoint, module:factory, or ws://HOST:PORT of `corevla serve`")
     c.add_argument("--episodes-per-task", type=int, default=50)
     c.add_argument("--skills", default="pick,push,pull,place,stack")
     c.add_argument("--out", required=True)

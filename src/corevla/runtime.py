@@ -62,6 +62,12 @@ NUMPY_AVX512 = "AVX512F,AVX512CD,AVX512_KNL,AVX512_KNM,AVX512_SKX,AVX512_CLX,AVX
 PORTABLE_ISA = (("ATEN_CPU_CAPABILITY", "avx2"), ("MKL_ENABLE_INSTRUCTIONS", "AVX2"), ("ONEDNN_MAX_CPU_ISA", "AVX2"),
                 ("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512), ("OPENBLAS_CORETYPE", "Haswell"))
 NEEDS_AVX2 = ("ATEN_CPU_CAPABILITY", "OPENBLAS_CORETYPE")  # not upper bounds: they would run AVX2 code regardless
+# numpy's OpenBLAS splits a LAPACK or BLAS call over its threads (one per core unless told
+# otherwise, read when numpy is imported), and the split changes the last bits: the
+# detector's whitening matrix (Cholesky, inverse) and so every s_t differed between an eval
+# started from a manifest and one started from cells, whose parent had set OMP_NUM_THREADS=1
+# before its workers imported numpy (docs/results.md, session 46). One thread everywhere.
+SERIAL_BLAS = (("OPENBLAS_NUM_THREADS", "1"),)
 
 
 def _has_avx2_fma(cpuinfo: str = "/proc/cpuinfo") -> bool:
@@ -75,13 +81,16 @@ def _has_avx2_fma(cpuinfo: str = "/proc/cpuinfo") -> bool:
 
 
 def pin_cpu_isa(cpuinfo: str = "/proc/cpuinfo") -> None:
-    """Hold the CPU kernels to AVX2 (:data:`PORTABLE_ISA`; a variable already set is kept).
+    """Hold the CPU kernels to AVX2 (:data:`PORTABLE_ISA`) and numpy's OpenBLAS to one
+    thread (:data:`SERIAL_BLAS`); a variable already set is kept.
     MKL's and oneDNN's variables are upper bounds and numpy's disables what is there; ATen's
     and OpenBLAS's are not bounds (they would run AVX2 code on a CPU without it), so they
     are set only where the CPU has AVX2 and FMA. ``COREVLA_NATIVE_ISA=1`` leaves the choice
     to the libraries: faster on some AVX-512 machines, but episodes then differ from runs on
     other CPUs. Idempotent; a process that imported numpy before the first call keeps
     numpy's own choice (:func:`cpu_capability` says which kernels run)."""
+    for name, value in SERIAL_BLAS:
+        os.environ.setdefault(name, value)
     if os.environ.get("COREVLA_NATIVE_ISA", "0") == "1":
         return
     avx2 = _has_avx2_fma(cpuinfo)

@@ -104,3 +104,30 @@ def test_calibrate_caps_the_rollouts_of_a_task(tmp_path):
     with pytest.raises(ValueError, match="max_tries_per_task"):
         calibrate("minivla-untrained", tmp_path / "bank.npz", max_tries_per_task=0)
     assert not (tmp_path / "bank.npz").exists()
+
+
+@pytest.mark.filterwarnings("ignore:task 'push'.*rank-deficient:UserWarning")  # 10 episodes, not the paper's 50
+def test_calibrate_through_a_policy_server_gives_the_in_process_bank(tmp_path):
+    """``corevla calibrate --policy ws://HOST:PORT``: each rollout worker queries a
+    ``corevla serve`` process, and the bank (every array and the metadata: policy
+    identity, latent width, action std) is the one calibrated in process."""
+    import numpy as np
+
+    from corevla.bench.calibrate import calibrate
+    from corevla.bench.demo import demo_policy
+    from corevla.policy.serve import start_server_process
+
+    policy, _, bank, _ = demo_policy()
+    assert bank is not None, "the stand-in checkpoint is committed"
+    proc, port = start_server_process(["--policy", policy, "--threads", "1", "--port", "0"])
+    try:
+        kw = dict(episodes_per_task=10, skills=["push"], workers=1)  # 7 fit and 3 calibration episodes (>= 20 queries)
+        here = calibrate(policy, tmp_path / "in_process.npz", **kw)
+        served = calibrate(f"ws://127.0.0.1:{port}", tmp_path / "served.npz", **kw)
+    finally:
+        proc.kill()
+        proc.wait()
+    a, b = np.load(here), np.load(served)
+    assert sorted(a.files) == sorted(b.files) and "t0__cov" in a.files
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)

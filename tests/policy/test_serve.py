@@ -102,6 +102,20 @@ def test_remote_bit_identical_seed(served, toy, samples):
     remote.close()
 
 
+def test_a_server_address_loads_as_a_remote_policy(served, toy):
+    """``--policy ws://HOST:PORT`` (calibrate, eval, demo): the registry connects to the server."""
+    handle, _, reference = served
+    remote = load_policy(handle.uri, connect_timeout_s=5.0)
+    assert isinstance(remote, RemotePolicy) and remote.metadata == reference.metadata
+    obs = toy.make_observation(reference.metadata, seed=5)
+    got, want = remote.infer(obs, PROMPT, samples=8, noise=7), reference.infer(obs, PROMPT, samples=8, noise=7)
+    np.testing.assert_array_equal(got.actions, want.actions)
+    np.testing.assert_array_equal(got.latent, want.latent)
+    remote.close()
+    with pytest.raises(ConnectionError, match="no policy server at ws://127.0.0.1:1 after 0.5 s"):
+        load_policy("ws://127.0.0.1:1", connect_timeout_s=0.5)
+
+
 def test_remote_generator_noise_advances_like_in_process(served, toy):
     handle, _, reference = served
     obs = toy.make_observation(reference.metadata, seed=5)

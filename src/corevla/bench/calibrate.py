@@ -71,7 +71,10 @@ def calibrate(policy_name: str, out: Path, episodes_per_task: int = 50, skills: 
 
     config = config or CoReConfig()
     skills = list(skills or SKILLS)
-    meta = load_policy(policy_name).metadata
+    probe = load_policy(policy_name)  # for its identity; the workers load their own
+    meta = probe.metadata
+    if hasattr(probe, "close"):  # a RemotePolicy: free the server's connection slot
+        probe.close()
     episodes: dict[str, list[np.ndarray]] = {s: [] for s in skills}
     seeds: dict[str, list[int]] = {s: [] for s in skills}
     actions: list[np.ndarray] = []

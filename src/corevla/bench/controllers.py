@@ -133,9 +133,10 @@ def parse_method(method: str) -> MethodSpec:
     return spec
 
 
-def make_controller(policy: str, method: str = "bare", bank: str | None = None) -> Controller:
-    """``expert`` or any name/path the policy registry loads (e.g. ``minivla``), run bare
-    or wrapped by CoRe (``method`` = core, core-no-subset, anchor-rollback, episode-reset,
+def make_controller(policy, method: str = "bare", bank: str | None = None) -> Controller:
+    """``expert``, any name/path the policy registry loads (e.g. ``minivla``, or a policy
+    server's ``ws://HOST:PORT``), or a Policy object (e.g. a ``RemotePolicy``), run bare or
+    wrapped by CoRe (``method`` = core, core-no-subset, anchor-rollback, episode-reset,
     each optionally ``+conformal`` and/or ``+oracle``, see :func:`parse_method`; these need the detection
     ``bank`` made by ``corevla calibrate``)."""
     if policy == "expert":
@@ -145,12 +146,13 @@ def make_controller(policy: str, method: str = "bare", bank: str | None = None) 
     from corevla.policy.registry import load_policy
 
     variant, threshold, oracle = parse_method(method)
+    if variant != "bare" and bank is None:
+        name = policy if isinstance(policy, str) else policy.metadata.name
+        raise ValueError(f"method {method!r} needs a detection bank: make one with `corevla calibrate --policy {name}`")
+    pol = load_policy(policy) if isinstance(policy, str) else policy
     if variant == "bare":
-        return PolicyController(load_policy(policy))
+        return PolicyController(pol)
     from corevla.core import CoReController
     from corevla.detect import load_bank
 
-    if bank is None:
-        raise ValueError(f"method {method!r} needs a detection bank: make one with `corevla calibrate --policy {policy}`")
-    pol = load_policy(policy)
     return CoReController(pol, load_bank(bank), variant=variant, threshold=threshold, oracle=oracle)

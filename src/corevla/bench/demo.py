@@ -83,7 +83,11 @@ def _side_by_side(a: list[np.ndarray], b: list[np.ndarray]) -> list[np.ndarray]:
 def _write_video(path: Path, frames: list[np.ndarray], every: int) -> None:
     import imageio.v2 as imageio
 
-    imageio.mimwrite(path, frames, fps=20 // every * 2, codec="libx264", quality=7, macro_block_size=8)
+    block = 16  # H.264 macroblocks: pad here (black) rather than let imageio resize and warn
+    h, w = frames[0].shape[:2]
+    if h % block or w % block:
+        frames = [np.pad(f, ((0, -h % block), (0, -w % block), (0, 0))) for f in frames]
+    imageio.mimwrite(path, frames, fps=20 // every * 2, codec="libx264", quality=7, macro_block_size=block)
 
 
 def _score_plot(core, spec, out: Path) -> Path | None:
@@ -159,7 +163,8 @@ def expert_demo(out: Path, pair: str, timing: str, seed: int, every: int = 3) ->
 
 
 def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: int = DEMO_SEED,
-             policy: str = "minivla", bank: str | Path | None = None, every: int = 3) -> Path:
+             policy: str = "minivla", bank: str | Path | None = None, every: int = 3,
+             policy_server: str | None = None) -> Path:
     from corevla.bench.controllers import PolicyController
     from corevla.core import CoReController
     from corevla.detect import load_bank
@@ -174,7 +179,7 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
     if note:
         print("note: " + note)
     out.mkdir(parents=True, exist_ok=True)
-    pol = load_policy(policy)
+    pol = load_policy(policy_server or policy)  # a ws:// address loads as a RemotePolicy
     if not bank_path.is_file():
         raise FileNotFoundError(f"no detection bank at {bank_path}: make one with `corevla calibrate --policy {policy}`")
     spec = make_spec(seed, pair, timing, load_min_completion(key))

@@ -47,7 +47,7 @@ from corevla.bench.manifest import (
 )
 from corevla.bench.store import ResultStore, StoreError  # noqa: F401  (re-exported)
 from corevla.config import CoReConfig
-from corevla.runtime import PORTABLE_ISA, cpu_capability, pin_cpu_isa
+from corevla.runtime import PORTABLE_ISA, SERIAL_BLAS, cpu_capability, pin_cpu_isa
 
 BACKENDS = ("local", "ray")
 MAX_CRASHES_PER_TASK = 2
@@ -90,15 +90,16 @@ class _PrefixController:
 
 
 def make_method_controller(policy: str, method: str, policy_server: str | None = None, bank: str | None = None):
-    """The controller of ``method`` around ``policy`` (``bare``: the policy alone)."""
+    """The controller of ``method`` around ``policy`` (``bare``: the policy alone). With
+    ``policy_server`` (``ws://host:port`` of ``corevla serve``) every method queries that
+    server instead of loading ``policy``, which then only names the records; the scripted
+    expert always runs here."""
     from corevla.bench import controllers
 
-    if policy_server:
-        if method != "bare":
-            raise ValueError(f"method {method!r} with a policy server is not wired yet; run it in-process")
+    if policy_server and policy != "expert":
         from corevla.policy.remote import RemotePolicy
 
-        return controllers.PolicyController(RemotePolicy(policy_server))
+        return controllers.make_controller(RemotePolicy(policy_server), method=method, bank=bank)
     return controllers.make_controller(policy, method=method, bank=bank)
 
 
@@ -425,7 +426,8 @@ class RayPool:
             raise RuntimeError(f"--backend ray needs Ray: `.venv/bin/pip install ray=={RAY_VERSION}`") from None
         self.ray = ray
         if not ray.is_initialized():
-            passed = ("VK_ICD_FILENAMES", "MS_ASSET_DIR", "COREVLA_CACHE", "COREVLA_NATIVE_ISA") + tuple(n for n, _ in PORTABLE_ISA)
+            passed = ("VK_ICD_FILENAMES", "MS_ASSET_DIR", "COREVLA_CACHE", "COREVLA_NATIVE_ISA") + tuple(
+                n for n, _ in PORTABLE_ISA + SERIAL_BLAS)
             env_vars = {k: os.environ[k] for k in passed if k in os.environ}
             env_vars.update(OMP_NUM_THREADS="1", MS_SKIP_ASSET_DOWNLOAD_PROMPT="1")
             kw = dict(include_dashboard=False, logging_level="warning", log_to_driver=False,

@@ -2,6 +2,9 @@
 
 ``load_policy`` accepts, in this order:
 
+0. a policy server's address, ``ws://HOST:PORT`` or ``wss://...`` (``corevla serve``, or any
+   server speaking its protocol): a :class:`~corevla.policy.remote.RemotePolicy`, the options
+   going to it (``api_key``, ``connect_timeout_s``);
 1. a registered name (``registered_policies()``), e.g. ``lerobot-tiny/pi0``;
 2. ``package.module:factory`` or ``path/to/file.py:factory``: the callable is called with
    the options and must return a Policy;
@@ -29,6 +32,7 @@ from typing import Callable
 from corevla.policy.protocol import Policy
 
 LEROBOT_FAMILIES = ("pi0", "pi05", "smolvla", "groot", "xvla")
+SERVER_SCHEMES = ("ws://", "wss://")  # a policy served by `corevla serve` (corevla.policy.remote)
 
 _REGISTRY: dict[str, str | Callable[..., Policy]] = {}
 
@@ -81,6 +85,10 @@ def _lerobot_family(folder: Path) -> str | None:
 
 def load_policy(name_or_path: str, **options) -> Policy:
     """Build the policy named by ``name_or_path`` (see module docstring); options go to its factory."""
+    if name_or_path.startswith(SERVER_SCHEMES):
+        from corevla.policy.remote import RemotePolicy
+
+        return RemotePolicy(name_or_path, **options)
     if name_or_path in _REGISTRY:
         factory = _REGISTRY[name_or_path]
         if isinstance(factory, str):

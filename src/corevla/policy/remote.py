@@ -91,7 +91,8 @@ class RemotePolicy:
                 raise RemotePolicyError("handshake", f"HTTP {e.response.status_code}: {body}") from None
             except (ConnectionRefusedError, OSError):
                 if time.monotonic() > deadline:
-                    raise ConnectionError(f"no policy server at {self.uri} after {timeout_s:.0f} s") from None
+                    raise ConnectionError(f"no policy server at {self.uri} after {timeout_s:g} s: start one with "
+                                          "`corevla serve --policy NAME_OR_PATH --port PORT`") from None
                 time.sleep(0.1)
 
     def _recv(self):

@@ -30,6 +30,11 @@ worker thread so its event loop keeps answering (pings, health checks, bad reque
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m corevla.policy.serve`: AVX2 kernels before numpy's import, as `corevla serve`
+    from corevla.runtime import pin_cpu_isa
+
+    pin_cpu_isa()
+
 import argparse
 import asyncio
 import concurrent.futures

@@ -9,6 +9,8 @@ the success predicate of the *current* instruction is evaluated at every control
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import sapien
 import torch
@@ -53,7 +55,11 @@ class LangSwitchTask(BaseEnv):
         return CameraConfig("render_camera", pose, 384, 384, 1.0, 0.01, 10)
 
     def _load_agent(self, options: dict):
-        super()._load_agent(options, sapien.Pose(p=[L.ROBOT_BASE_X, 0, 0]))
+        with warnings.catch_warnings():
+            # the xArm6's passive gripper joints get a float64 gymnasium Box, which gymnasium
+            # warns about at every agent load; nothing reads that action space
+            warnings.filterwarnings("ignore", message=r".*Box (low|high)'s precision lowered", category=UserWarning)
+            super()._load_agent(options, sapien.Pose(p=[L.ROBOT_BASE_X, 0, 0]))
 
     def _load_scene(self, options: dict):
         self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=0.0)
