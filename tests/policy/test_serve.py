@@ -116,6 +116,27 @@ def test_a_server_address_loads_as_a_remote_policy(served, toy):
         load_policy("ws://127.0.0.1:1", connect_timeout_s=0.5)
 
 
+def test_remote_reconnects_when_the_server_comes_back(toy):
+    """A server that goes away fails the request in flight with a clear ConnectionError (an
+    eval stores no record for that episode); once it is back on the same port with the same
+    policy, the next request connects again and answers as before."""
+    reference = toy.make_policy(seed=3)
+    obs = toy.make_observation(reference.metadata, seed=2)
+    with PolicyServer(toy.make_policy(seed=3), port=0).start_in_thread() as handle:
+        port = handle.port
+        remote = RemotePolicy(handle.uri, connect_timeout_s=10.0)
+        first = remote.infer(obs, PROMPT, samples=2, noise=5)
+    with pytest.raises(ConnectionError, match="closed the connection during a request.*connects again"):
+        remote.infer(obs, PROMPT, samples=2, noise=5)
+    with PolicyServer(toy.make_policy(seed=3), port=port).start_in_thread():
+        again = remote.infer(obs, PROMPT, samples=2, noise=5)
+    np.testing.assert_array_equal(again.actions, first.actions)
+    np.testing.assert_array_equal(first.actions, reference.infer(obs, PROMPT, samples=2, noise=5).actions)
+    remote.close()
+    with pytest.raises(RuntimeError, match="is closed"):
+        remote.infer(obs, PROMPT)
+
+
 def test_remote_generator_noise_advances_like_in_process(served, toy):
     handle, _, reference = served
     obs = toy.make_observation(reference.metadata, seed=5)

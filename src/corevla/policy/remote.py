@@ -46,7 +46,11 @@ class RemotePolicy:
 
     ``RemotePolicy("127.0.0.1", 8000, api_key=None)`` or ``RemotePolicy("ws://host:port")``.
     Waits up to ``connect_timeout_s`` for the server to come up. Not thread-safe across
-    concurrent calls (a lock serializes them).
+    concurrent calls (a lock serializes them). If the server goes away during a request,
+    that request raises ``ConnectionError`` and the next one connects again (waiting up to
+    ``connect_timeout_s``), provided the server comes back with the same policy metadata:
+    requests that carry their noise (CoRe's always do) answer as before; the server's own
+    sampling stream (``noise=None``) restarts with the server.
     """
 
     def __init__(
@@ -64,16 +68,23 @@ class RemotePolicy:
         self._api_key = api_key
         self._max_frame_bytes = max_frame_bytes
         self._lock = threading.Lock()
-        self._ws = self._connect(connect_timeout_s)
+        self._connect_timeout_s = connect_timeout_s
+        self._ws, self._closed = None, False
+        frame = self._open()
+        self.server_info = frame
+        self.metadata = PolicyMetadata.from_dict(frame["policy"])
+
+    def _open(self) -> dict:
+        """Connect and read the server's metadata frame."""
+        self._ws = self._connect(self._connect_timeout_s)
         frame = self._recv()
         if not isinstance(frame, dict) or frame.get("protocol") != PROTOCOL:
             self.close()
             raise RuntimeError(
-                f"server at {uri} does not speak {PROTOCOL} (metadata frame: {str(frame)[:200]}); "
+                f"server at {self.uri} does not speak {PROTOCOL} (metadata frame: {str(frame)[:200]}); "
                 "a plain openpi server cannot return K samples or latents"
             )
-        self.server_info = frame
-        self.metadata = PolicyMetadata.from_dict(frame["policy"])
+        return frame
 
     def _connect(self, timeout_s: float):
         from websockets.exceptions import InvalidStatus
@@ -102,9 +113,29 @@ class RemotePolicy:
         return msgpack_numpy.unpackb(msg, max_array_bytes=self._max_frame_bytes or 2**62)
 
     def _call(self, req: dict) -> dict:
+        from websockets.exceptions import ConnectionClosed
+
         with self._lock:
-            self._ws.send(msgpack_numpy.packb(req))
-            return self._recv()
+            if self._closed:
+                raise RuntimeError(f"this RemotePolicy ({self.uri}) is closed")
+            if self._ws is None:  # the server went away during an earlier request
+                frame = self._open()
+                if frame.get("policy") != self.server_info["policy"]:
+                    self.close()
+                    raise RuntimeError(
+                        f"the server at {self.uri} came back with another policy "
+                        f"({frame.get('policy', {}).get('name')!r}, was {self.metadata.name!r})"
+                    )
+            try:
+                self._ws.send(msgpack_numpy.packb(req))
+                return self._recv()
+            except ConnectionClosed as e:
+                self._ws = None
+                raise ConnectionError(
+                    f"the policy server at {self.uri} closed the connection during a request ({e}); restart it "
+                    f"(`corevla serve ...`): the next request connects again, waiting up to "
+                    f"{self._connect_timeout_s:g} s"
+                ) from None
 
     # -- Policy protocol
     def infer(self, obs: Observation, prompt: str, samples: int = 1, noise=None) -> PolicyOutput:
@@ -144,7 +175,10 @@ class RemotePolicy:
         self._call({CONTROL_KEY: "set_rng_state", "rng_state": bytes(state)})
 
     def close(self) -> None:
-        self._ws.close()
+        self._closed = True
+        if self._ws is not None:
+            self._ws.close()
+            self._ws = None
 
     def __enter__(self):
         return self
