@@ -166,12 +166,14 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
              policy: str = "minivla", bank: str | Path | None = None, every: int = 3,
              policy_server: str | None = None) -> Path:
     from corevla.bench.controllers import PolicyController
+    from corevla.bench.runner import worker_setup
     from corevla.core import CoReController
     from corevla.detect import load_bank
     from corevla.envs.langswitch.env import LangSwitchEnv
     from corevla.envs.langswitch.pairs import load_min_completion, make_spec
     from corevla.policy.registry import load_policy
 
+    worker_setup()  # one torch thread, as an eval worker: both episodes are the eval's, bit for bit
     policy, key, bank_path, note = demo_policy(policy, bank)
     if bank_path is None:
         print("note: neither bundled minivla weights nor the stand-in checkpoint: showing the scripted expert")
