@@ -84,8 +84,7 @@ SCORE_PROBE = (
 )
 
 
-@pytest.mark.parametrize("threads", ["1", "2"])
-def test_the_detector_score_does_not_depend_on_the_blas_threads_of_the_process(threads):
+def test_the_detector_score_does_not_depend_on_the_blas_threads_of_the_process():
     """s_t (Eq. 2) is one Cholesky, one inverse and one matrix-vector product in numpy's
     OpenBLAS, whose thread count is read at numpy's import: an eval started from a manifest
     and one started from cells (whose parent had set OMP_NUM_THREADS=1) scored differently
@@ -96,4 +95,4 @@ def test_the_detector_score_does_not_depend_on_the_blas_threads_of_the_process(t
                              text=True, timeout=120, check=True)
         return out.stdout.strip()
 
-    assert run({"OMP_NUM_THREADS": threads}) == run({"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
+    assert run({"OMP_NUM_THREADS": "2"}) == run({"OMP_NUM_THREADS": "1"})

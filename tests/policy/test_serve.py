@@ -103,7 +103,7 @@ def test_remote_bit_identical_seed(served, toy, samples):
 
 
 def test_a_server_address_loads_as_a_remote_policy(served, toy):
-    """``--policy ws://HOST:PORT`` (calibrate, eval, demo): the registry connects to the server."""
+    """``--policy ws://HOST:PORT`` (``corevla calibrate``, tools, benchmarks): the registry connects to the server."""
     handle, _, reference = served
     remote = load_policy(handle.uri, connect_timeout_s=5.0)
     assert isinstance(remote, RemotePolicy) and remote.metadata == reference.metadata
