@@ -20,7 +20,7 @@ target), inheriting t''s static pre-interaction scene.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,6 +65,22 @@ def integrate_chunk(q0: np.ndarray, chunk: np.ndarray, h: int) -> np.ndarray:
     return np.asarray(chunk[h - 1], dtype=np.float64).copy()
 
 
+def clean_divergence(frame: TraceFrame, clean: np.ndarray, n_exec: int,
+                     tcp_of: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """Eq. 4, second case, for every step j of the frame's chunk: [N]. Step 0 is the
+    recorded configuration, step j the chunk's j-th target; the clean path is padded with
+    its last row where the clean rollout ended earlier."""
+    clean = np.asarray(clean, dtype=np.float64)
+    q0 = np.concatenate([frame.scene.qpos[:6], [frame.obs.state[6]]])
+    out = np.empty(n_exec)
+    for j in range(n_exec):
+        q = integrate_chunk(q0, frame.chunk, j)
+        c = clean[min(j, len(clean) - 1)]
+        out[j] = (np.linalg.norm(tcp_of(c) - tcp_of(q)) if tcp_of is not None
+                  else np.linalg.norm(c[:6] - q[:6]))
+    return out
+
+
 def clearance(tcp: np.ndarray, scene: SceneState, half_extents: dict[str, np.ndarray]) -> float:
     """Smallest TCP distance to a movable object's surface."""
     return min(
@@ -96,14 +112,23 @@ def find_anchor(
     delta: float,
     noise_seed: int,
     clean_under_new: Callable[[TraceFrame], bool] | None = None,
-    clean_q: Sequence[np.ndarray] | None = None,
+    clean_path: Callable[[TraceFrame], np.ndarray] | None = None,
+    tcp_of: Callable[[np.ndarray], np.ndarray] | None = None,
+    clean_displaced: Callable[[TraceFrame], bool] | None = None,
     min_clearance: float = ANCHOR_CLEARANCE,
 ) -> Anchor:
     """Scan ``trace`` from ``trace.start`` for the divergence onset and return the anchor.
 
-    ``clean_q[i]`` (same-instruction case of Eq. 4) is the configuration a clean rollout
-    has at trace frame i. ``clean_under_new(frame)`` decides the fallback: the most recent
-    gated frame whose short rollout under the new instruction stays in distribution.
+    Same-instruction case of Eq. 4: ``clean_path(frame)`` gives the configurations [N, 7]
+    a clean rollout has at that frame's query and the N - 1 control steps after it;
+    d_{t,j} compares them with the recorded configuration (j = 0) and the executed chunk
+    (j > 0), in joint space, or, with ``tcp_of`` (FK to the TCP), in task space as the
+    paper does on LIBERO (delta then in metres). ``clean_displaced(frame)``, when given,
+    also marks a frame as diverged when its objects are displaced from the clean
+    rollout's (an Object Displace or a dropped cube leaves the arm on its clean path
+    while the scene is not). ``clean_under_new(frame)`` decides the
+    fallback: the most recent gated frame whose short rollout under the new instruction
+    stays in distribution.
     """
     if len(trace) == 0:
         raise ValueError("cannot anchor on an empty trace")
@@ -120,10 +145,12 @@ def find_anchor(
             continue
         gated.append(i)
         if same:
-            if clean_q is None:
-                raise ValueError("an unchanged instruction needs clean_q (Eq. 4, second case)")
-            d_t = float(np.linalg.norm(np.asarray(clean_q[i])[:6] - f.scene.qpos[:6]))
-            d_steps = np.full(n_exec, d_t)
+            if clean_path is None:
+                raise ValueError("an unchanged instruction needs a clean rollout, clean_path (Eq. 4, second case)")
+            d_steps = clean_divergence(f, clean_path(f), n_exec, tcp_of)
+            d_t = float(d_steps[0])
+            if clean_displaced is not None and clean_displaced(f):
+                d_t = float("inf")
         else:
             seed = int(noise_seed) * 10_007 + i
             a_old = policy.infer(f.obs, old_prompt, 1, noise=seed).actions[0]

@@ -130,6 +130,38 @@ def cmd_mincomp(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_perturb(a: argparse.Namespace) -> int:
+    from corevla.envs.langswitch.perturb import PerturbationError
+
+    try:
+        return _cmd_perturb(a)
+    except (PerturbationError, ValueError, RuntimeError, FileNotFoundError) as e:
+        raise SystemExit(f"corevla perturb {a.what}: {e}") from None
+
+
+def _cmd_perturb(a: argparse.Namespace) -> int:
+    from corevla.bench import perturbation
+    from corevla.bench.runner import worker_setup
+
+    if a.what == "phases":
+        worker_setup()  # the phases are measured as the eval workers run the policy
+        print(json.dumps(perturbation.measure_phases(a.policy, a.episodes, a.seed_start, _csv(a.skills)), indent=2))
+        return 0
+    from corevla.bench.controllers import default_bank
+
+    if a.out is None:
+        raise ValueError("--out is required")
+    methods = _csv(a.method)
+    bank = a.bank or (default_bank(a.policy) if any(m != "bare" for m in methods) else None)
+    if bank is None and any(m != "bare" for m in methods):
+        raise ValueError(f"{a.method} needs a detection bank: pass --bank or make one with `corevla calibrate`")
+    perturbation.run_perturbation(a.policy, methods, _csv(a.tasks), _csv(a.timings), a.episodes, Path(a.out),
+                                  workers=a.workers, bank=bank, seed_start=a.seed_start,
+                                  seed_stop=a.seed_start + a.seed_scan)
+    print((Path(a.out) / "table.md").read_text())
+    return 0
+
+
 def cmd_demo(a: argparse.Namespace) -> int:
     from corevla.bench.demo import run_demo
 
@@ -262,6 +294,22 @@ def main(argv: list[str] | None = None) -> int:
 
     from corevla.bench.demo import DEMO_PAIR, DEMO_SEED, DEMO_TIMING
 
+    pt = sub.add_parser("perturb", help="physical perturbations on LangSwitch: measure phases, run bare vs CoRe")
+    pt.add_argument("what", choices=["phases", "run"])
+    pt.add_argument("--policy", default="minivla")
+    pt.add_argument("--method", default="bare,core", help="comma list starting with bare (it decides validity)")
+    pt.add_argument("--tasks", default="pick+displace,place+displace,pick+drop,place+drop",
+                    help="comma list of SKILL+FAMILY, families displace (pick, place, stack) and drop (pick, place, stack)")
+    pt.add_argument("--timings", default="shallow,mid,deep")
+    pt.add_argument("--episodes", type=int, default=20, help="run: valid seeds per cell; phases: clean rollouts per skill")
+    pt.add_argument("--skills", default="pick,place,stack", help="phases: skills to measure")
+    pt.add_argument("--seed-start", type=int, default=None, help="default: 0 for run, 2000 for phases (as mincomp)")
+    pt.add_argument("--seed-scan", type=int, default=400)
+    pt.add_argument("--workers", type=int, default=1)
+    pt.add_argument("--bank", default=None)
+    pt.add_argument("--out", default=None)
+    pt.set_defaults(fn=cmd_perturb)
+
     d = sub.add_parser("demo", help="one switch episode, bare and with CoRe: videos, imagined frames, HTML page")
     d.add_argument("--out", default="out/demo")
     d.add_argument("--pair", default=DEMO_PAIR)
@@ -327,6 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in PASSTHROUGH:  # these own their argument parsers
         return PASSTHROUGH[argv[0]](argparse.Namespace(), argv[1:])
     a = p.parse_args(argv)
+    if a.cmd == "perturb" and a.seed_start is None:
+        a.seed_start = 2000 if a.what == "phases" else 0
     return a.fn(a)
 
 

@@ -11,6 +11,10 @@ import json
 from dataclasses import asdict, dataclass
 
 
+# fields added after the first stores, with their defaults (see CoReConfig.digest)
+ADDED_LATER = {"anchor_delta_tcp": 0.08}
+
+
 @dataclass(frozen=True)
 class CoReConfig:
     # Online suffix OOD detection (Eq. 2)
@@ -25,6 +29,7 @@ class CoReConfig:
     bank_fit_fraction: float = 0.7  # fixed 70/30 fit / calibration split
     # Phase-aware recovery anchoring (Eq. 3-5)
     anchor_delta: float = 0.09  # delta (LS), normalised actions
+    anchor_delta_tcp: float = 0.08  # delta (LB), metres of TCP deviation: unchanged instruction
     # Counterfactual continuation (Eq. 6)
     d_prox: float = 0.02  # d_prox (LS), metres to object surface
     rollout_cap_ticks: int = 15  # rollout cap
@@ -45,6 +50,9 @@ class CoReConfig:
         return asdict(self)
 
     def digest(self) -> str:
-        """Short stable hash, recorded in manifests and banks."""
-        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        """Short stable hash, recorded in manifests and banks. A field added after stores
+        were written enters it only when it differs from its default, so those stores'
+        hash stays valid."""
+        d = {k: v for k, v in self.to_dict().items() if not (k in ADDED_LATER and v == ADDED_LATER[k])}
+        blob = json.dumps(d, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:12]

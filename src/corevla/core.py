@@ -15,7 +15,14 @@ Variants for the paper's mechanism ablation (``variant``):
 - ``anchor-rollback``: realign to the anchor itself (objects and arm as at the anchor).
 - ``episode-reset``: realign to the episode's initial state.
 ``oracle=True`` (``--method VARIANT+oracle``) adds a detection oracle for analysis: the first
-query under the switched instruction triggers, whatever s_t (reason "oracle").
+query under the switched instruction (or after a physical perturbation) triggers, whatever
+s_t (reason "oracle").
+
+Physical perturbations (the instruction unchanged): a trigger recovers only when the episode
+has a clean reference rollout (:meth:`CoReController.set_clean_reference`, as the paper's
+LIBERO protocol has); the anchor then uses Eq. 4's second case in task space (TCP deviation
+from the clean rollout, delta of ``anchor_delta_tcp`` metres). Without one, as in LangSwitch's
+No-Switch episodes, a trigger with no instruction change is counted as a false trigger.
 """
 
 from __future__ import annotations
@@ -123,6 +130,10 @@ class CoReController:
         self.prompt = instruction.text
         self.switched_from: str | None = None  # l of the episode's switch; later recoveries chain on it
         self.switch_query: int | None = None  # detector query index of the first query under l'
+        self.perturb_query: int | None = None  # the first query after a physical perturbation (oracle only)
+        self.clean: np.ndarray | None = None  # [T, 7] clean rollout, q before every policy step
+        self.clean_objects: dict[str, np.ndarray] = {}  # name -> [T, 7] object poses of that rollout
+        self.policy_step = 0  # policy control steps executed (recovery motions excluded)
         self.gen = torch.Generator().manual_seed(POLICY_SEED_OFFSET + seed)
         self.trace, self.queue, self.recovery = Trace(), [], None
         self.detector.reset()
@@ -145,6 +156,23 @@ class CoReController:
         self.switched_from, self.prompt = self.prompt, instruction.text
         self.switch_query = self.detector.t
 
+    def set_clean_reference(self, q: np.ndarray, objects: dict[str, np.ndarray] | None = None) -> None:
+        """The clean rollout of this episode: q7 before every policy step [T, 7] and, if
+        given, each object's pose then ([T, 7]: position, wxyz quaternion). A trigger with
+        the instruction unchanged then recovers, anchored by Eq. 4's second case."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != 7 or len(q) == 0 or not np.all(np.isfinite(q)):
+            raise ValueError(f"a clean reference is [T >= 1, 7] finite configurations, got shape {q.shape}")
+        objs = {n: np.asarray(v, dtype=np.float64) for n, v in (objects or {}).items()}
+        bad = {n: v.shape for n, v in objs.items() if v.shape != (len(q), 7)}
+        if bad:
+            raise ValueError(f"clean object poses must be [T={len(q)}, 7] (position + wxyz quaternion) each, got {bad}")
+        self.clean, self.clean_objects = q, objs
+
+    def perturbed(self) -> None:
+        """A physical perturbation happened (used only by the detection oracle)."""
+        self.perturb_query = self.detector.t
+
     @property
     def in_recovery(self) -> bool:
         return self.recovery is not None
@@ -164,6 +192,7 @@ class CoReController:
             if self.recovery is not None:
                 self.step -= 1
                 return self.act()
+        self.policy_step += 1
         return self.queue.pop(0)
 
     def episode_info(self) -> dict:
@@ -194,15 +223,16 @@ class CoReController:
             self.labels = {cam: emb.seg_labels(obs.seg_ids) for cam in obs.frames}
         self.synth.capture(obs.frames, self.labels, {n: o for n, o in scene.objects.items()})
         held = emb.prims.holding()
-        frame = TraceFrame(self.step, obs, out.actions[0], scene, emb.tcp(), self.prompt, held)
+        frame = TraceFrame(self.step, obs, out.actions[0], scene, emb.tcp(), self.prompt, held,
+                           policy_step=self.policy_step)
         self.trace.append(frame)
-        force = self.oracle and self.switch_query is not None and self.detector.t == self.switch_query
+        force = self.oracle and self.detector.t in (self.switch_query, self.perturb_query)
         event = self.detector.update(out.latent, emb.task_of(self.prompt), force=force)
         if event is not None:
-            if self.switched_from is None:
-                # no instruction change in this episode: the unchanged-instruction anchor
-                # (Eq. 4, second case) needs a clean reference rollout, which LangSwitch
-                # does not record; the trigger is counted as a false trigger.
+            if self.switched_from is None and self.clean is None:
+                # no instruction change and no clean reference rollout, which the
+                # unchanged-instruction anchor (Eq. 4, second case) needs: LangSwitch's
+                # No-Switch episodes; the trigger is counted as a false trigger.
                 self.false_triggers += 1
                 self.false_trigger_events.append(dict(
                     step=self.step, query=int(event.query_index), task=event.task, reason=event.reason,
@@ -221,8 +251,14 @@ class CoReController:
         cfg, emb = self.config, self.emb
         self._rng_at_entry = self.gen.get_state()
         half = emb.half_extents()
-        anchor = find_anchor(self.trace, self.policy, self.switched_from, self.prompt, self.sigma, half,
-                             cfg.anchor_delta, noise_seed=POLICY_SEED_OFFSET + self.seed)
+        if self.switched_from is None:  # physical perturbation: Eq. 4, second case, task space
+            anchor = find_anchor(self.trace, self.policy, self.prompt, self.prompt, self.sigma, half,
+                                 cfg.anchor_delta_tcp, noise_seed=POLICY_SEED_OFFSET + self.seed,
+                                 clean_path=self._clean_path, tcp_of=emb.tcp_of,
+                                 clean_displaced=self._clean_displaced if self.clean_objects else None)
+        else:
+            anchor = find_anchor(self.trace, self.policy, self.switched_from, self.prompt, self.sigma, half,
+                                 cfg.anchor_delta, noise_seed=POLICY_SEED_OFFSET + self.seed)
         af = self.trace[anchor.index]
         rec = RecoveryRecord(self.step, _finite(event.score), anchor.index, af.step, anchor.kind, anchor.h_star,
                              trigger_query=int(event.query_index), trigger_reason=event.reason,
@@ -266,9 +302,22 @@ class CoReController:
         rec.planning_s = time.perf_counter() - t0
         self._start_realign(rec, anchor, rejoin, q_star, subset, remainder)
 
+    def _clean_path(self, frame: TraceFrame) -> np.ndarray:
+        """The clean rollout's configurations from the frame's policy step on, one chunk."""
+        k = min(frame.policy_step, len(self.clean) - 1)
+        return self.clean[k : k + self.n_exec]
+
+    def _clean_displaced(self, frame: TraceFrame) -> bool:
+        """Some object of the frame is displaced (the probe stage's test) from the clean
+        rollout's pose at the same policy step."""
+        k = min(frame.policy_step, len(self.clean) - 1)
+        ref = {n: ObjectPose(n, v[k, :3], v[k, 3:]) for n, v in self.clean_objects.items()}
+        live = {n: o for n, o in frame.scene.objects.items() if n in ref}
+        return bool(displaced_set(live, ref, self.config))
+
     def _score_trace(self) -> list[float]:
         """s_t of the detector's queries from the switch to now (rounded; None: unscored)."""
-        start = self.switch_query or 0
+        start = self.switch_query if self.switch_query is not None else (self.perturb_query or 0)
         return [None if np.isnan(r.score) else round(float(r.score), 3) for r in self.detector.history[start:]]
 
     def _save(self, rec: RecoveryRecord, what: str, af: TraceFrame, rollout: Rollout) -> None:

@@ -24,6 +24,7 @@ class TraceFrame:
     prompt: str
     held: str | None = None  # object in the gripper at the query, if any
     score: float | None = None  # detector score s_t (Eq. 2)
+    policy_step: int = -1  # policy control steps before the query (recovery motions excluded)
 
 
 @dataclass

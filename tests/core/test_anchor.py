@@ -83,5 +83,35 @@ def test_scan_starts_at_the_last_recovery_endpoint_and_unsettled_frames_are_skip
 
 
 def test_unchanged_instruction_needs_a_clean_reference():
-    with pytest.raises(ValueError, match="clean_q"):
+    with pytest.raises(ValueError, match="clean_path"):
         find_anchor(make_trace(n=3), ScriptedPolicy(), "old", "old", SIGMA, HALF, 0.09, 0)
+
+
+def _clean_path_stopping_at(q_stop):
+    """A clean rollout moving joint 0 by +0.01 per control step until it rests at q_stop."""
+    def path(frame):
+        k = frame.step  # make_trace: control step of the query
+        q = np.zeros((N, 7))
+        q[:, 0] = np.minimum(0.01 * (k + np.arange(N)), q_stop)
+        return q
+    return path
+
+
+@pytest.mark.parametrize("tcp_of, delta", [(None, 0.012), (lambda q: np.array([2.0 * q[0], 0.0, 0.0]), 0.024)])
+def test_unchanged_instruction_anchors_where_the_trace_leaves_the_clean_rollout(tcp_of, delta):
+    # the trace keeps moving joint 0 (0.04 per query); the clean rollout rests at 0.08 from
+    # control step 8: frames 0-2 agree, frame 3 is 0.04 off (Eq. 4, second case)
+    tr = make_trace(n=6)
+    a = find_anchor(tr, ScriptedPolicy(), "old", "old", SIGMA, HALF, delta, noise_seed=0,
+                    clean_path=_clean_path_stopping_at(0.08), tcp_of=tcp_of)
+    assert (a.kind, a.index) == ("onset", 2)
+    # inside frame 2's chunk the executed targets 0.09, 0.10, 0.11 leave the resting clean
+    # arm by 0.01 j: running means 0, .005, .01, .015 first exceed 0.012 at j = 3 (Eq. 5)
+    assert a.h_star == 3 and np.isclose(a.q[0], 0.11)
+    assert a.divergence[2] == 0.0 and np.isclose(a.divergence[3], 0.04 * (2.0 if tcp_of else 1.0))
+
+
+def test_unchanged_instruction_without_divergence_falls_back_to_the_latest_gated_frame():
+    a = find_anchor(make_trace(n=4), ScriptedPolicy(), "old", "old", SIGMA, HALF, 0.012, noise_seed=0,
+                    clean_path=_clean_path_stopping_at(np.inf))
+    assert (a.kind, a.index) == ("fallback", 3)

@@ -185,6 +185,10 @@ class EpisodeWorker:
                 episode_id=c.key, reference=c.reference, task=c.task, timing=c.timing, seed=c.seed,
                 switch_tick=c.switch_tick, valid=rec["valid"], invalid_reason=rec["invalid_reason"], steps=rec["steps"],
             )  # fmt: skip
+        if task["kind"] == "perturbed":
+            from corevla.bench.perturbation import run_seed
+
+            return run_seed(self, task)
         raise ValueError(f"unknown task kind {task['kind']!r}")
 
     def close(self):

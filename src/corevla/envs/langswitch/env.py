@@ -151,6 +151,16 @@ class LangSwitchEnv:
         self.task.agent.controller.reset()
         self.success_now = self._eval()
 
+    def set_object_pose(self, color: str, position: np.ndarray, quaternion: np.ndarray) -> None:
+        """Move one cube (zero velocities), leaving the arm and its controller as they are."""
+        from mani_skill.utils.structs.pose import Pose
+
+        cube = self.task.cubes[self.layout.cube_index(color)]
+        cube.set_pose(Pose.create_from_pq(p=np.asarray(position)[None], q=np.asarray(quaternion)[None]))
+        cube.set_linear_velocity(torch.zeros((1, 3)))
+        cube.set_angular_velocity(torch.zeros((1, 3)))
+        self.success_now = self._eval()
+
     def snapshot(self) -> dict:
         """The whole simulator state (every body's pose and velocity and the arm's joints,
         ManiSkill's ``get_state_dict``) and the episode's counters, for :meth:`restore`: a

@@ -1,0 +1,400 @@
+"""Perturbed LangSwitch episodes: injection, validity, the clean reference, the phases.
+
+Paper, Appendix "Perturbation Injection and Timing" (LIBERO part), carried to LangSwitch
+by :mod:`corevla.envs.langswitch.perturb`. One seed of a cell runs, in one worker:
+
+1. the clean rollout (no perturbation) of the policy as CoRe queries it (K samples, the
+   first executed): the arm configuration and object poses at every policy step are the
+   *clean reference* of Eq. 4's unchanged-instruction case;
+2. the perturbed episode of every method on the same seed. The bare episode decides
+   validity: a seed whose perturbation never fires (the task finished first, the cube was
+   never lifted, no admissible displacement) or whose open gripper still holds the cube is
+   skipped for every method alike.
+
+Phases (``measure_phases``) come from clean rollouts of successful episodes only: the
+pre-contact phase is the earliest step at which the target first moves, the carry phase
+the shortest time from lift-off (1 cm above spawn) to release.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from datetime import date
+
+import numpy as np
+
+from corevla.config import CoReConfig
+from corevla.envs.langswitch import perturb as P
+from corevla.envs.langswitch.env import GRIPPER_OPEN
+from corevla.envs.langswitch.pairs import make_spec
+
+INJECTION_STREAM = 0x9E27  # the injection's own generator: default_rng([seed, INJECTION_STREAM])
+
+
+def _q7(env) -> np.ndarray:
+    return np.concatenate([env.qpos()[:6], [env.gripper_opening()]])
+
+
+class _Recorder:
+    """Wraps a controller: the configuration before every control step, and the target's
+    first move, lift-off and release steps."""
+
+    def __init__(self, inner):
+        self.inner, self.name = inner, inner.name
+
+    def start(self, env, ins, seed):
+        self.env, self.ins, self.qs, self.objects = env, ins, [], {}
+        self.track = dict(first_move=None, lift=None, release=None)
+        self.p0 = env.scene_state().objects[ins.color].position.copy()
+        self.inner.start(env, ins, seed)
+
+    def switch(self, ins):
+        self.inner.switch(ins)
+
+    def act(self):
+        self.qs.append(_q7(self.env))
+        for n, o in self.env.scene_state().objects.items():
+            self.objects.setdefault(n, []).append(np.concatenate([o.position, o.quaternion]))
+        return self.inner.act()
+
+    def observe_step(self, env, step):
+        p, t = env.scene_state().objects[self.ins.color].position, self.track
+        if t["first_move"] is None and np.linalg.norm(p - self.p0) > P.MOVE_TOL:
+            t["first_move"] = step + 1
+        if t["lift"] is None:
+            if p[2] > self.p0[2] + P.LIFT_HEIGHT:
+                t["lift"] = step + 1
+        elif t["release"] is None and not P.holding(env, self.ins):
+            t["release"] = step + 1
+
+
+def clean_rollout(env, controller, seed: int, skill: str) -> tuple[np.ndarray, dict[str, np.ndarray], dict]:
+    """The unperturbed episode: q7 (6 joints + gripper) before every policy step [T, 7],
+    every object's pose then (name -> [T, 7]: position, wxyz quaternion), and its record
+    with the target's first-move, lift-off and release steps."""
+    from corevla.bench.episode import run_episode
+
+    rec_ctl = _Recorder(controller)
+    rec = run_episode(env, rec_ctl, make_spec(seed, skill, None, None), method="clean-reference",
+                      on_step=rec_ctl.observe_step)
+    objects = {n: np.asarray(v, dtype=np.float64) for n, v in rec_ctl.objects.items()}
+    return np.asarray(rec_ctl.qs, dtype=np.float64), objects, dict(rec, **rec_ctl.track)
+
+
+def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "bare",
+                          clean_reference: tuple[np.ndarray, dict] | None = None) -> dict:
+    """One perturbed episode; the cap counts policy control steps, recovery motions excluded."""
+    t0 = time.perf_counter()
+    ins = spec.old
+    rec = dict(
+        bench="langswitch-perturb", policy=controller.name, method=method, task=spec.task,
+        family=P.FAMILIES[spec.family], perturbation=spec.family, timing=spec.timing, seed=spec.seed,
+        instruction=ins.text, new_instruction=None, perturb_tick=spec.tick, perturb_step=None, perturb=None,
+        valid=True, invalid_reason=None, success=False, steps=0,
+    )  # fmt: skip
+    try:
+        env.reset(spec.seed, ins)
+    except Exception as e:
+        rec.update(valid=False, invalid_reason=f"scene construction failed: {e}", wall_s=time.perf_counter() - t0)
+        return rec
+    controller.start(env, ins, spec.seed)
+    if clean_reference is not None:
+        controller.set_clean_reference(*clean_reference)
+    rng = np.random.default_rng([int(spec.seed), INJECTION_STREAM])
+    fired, lift, hold = False, None, 0
+    step, policy_steps = -1, 0
+
+    def invalid(reason):
+        rec.update(valid=False, invalid_reason=reason)
+
+    while policy_steps < spec.cap:
+        step += 1
+        recovering = getattr(controller, "in_recovery", False)
+        if not fired and not recovering:
+            info = None
+            if spec.family == "displace":
+                if policy_steps >= spec.tick or P.tcp_near_target(env, ins):
+                    info = P.displace(env, ins, rng)
+                    if info is None:
+                        invalid(f"no admissible displacement in {P.DISPLACE_ATTEMPTS} directions")
+                        break
+                    if "deferred" in info:
+                        info = None
+            else:
+                if lift is None and P.lifted(env, ins):
+                    lift = policy_steps
+                if lift is not None and policy_steps >= lift + spec.tick:
+                    if not P.holding(env, ins):
+                        invalid("target not in the gripper at the drop tick")
+                        break
+                    info, hold = dict(object=ins.color, lift_step=lift), P.DROP_HOLD
+            if info is not None:
+                fired = True
+                rec.update(perturb_step=policy_steps, perturb=info)
+                if hasattr(controller, "perturbed"):
+                    controller.perturbed()
+        a = controller.act()
+        if hold > 0:  # the fingers are held open whoever commands the arm
+            a = np.array(a, dtype=np.float64)
+            a[6] = GRIPPER_OPEN
+            hold -= 1
+        ok = env.step(a)
+        if spec.family == "drop" and fired and rec["perturb"].get("held_after") is None and hold == 0:
+            rec["perturb"]["held_after"] = P.holding(env, ins)
+            if rec["perturb"]["held_after"]:
+                invalid("the open gripper still holds the target")
+                break
+        if not getattr(controller, "in_recovery", False):
+            policy_steps += 1
+        rec["steps"] = step + 1
+        if ok:
+            if not fired:
+                invalid("perturbation never fired: the task finished first")
+            else:
+                rec["success"] = True
+            break
+    else:
+        if not fired:
+            invalid("perturbation never fired: " + ("the target was never lifted" if spec.family == "drop"
+                                                    else "the episode ended first"))
+    info = getattr(controller, "episode_info", None)
+    if info is not None:
+        rec.update(info())
+        first = rec.get("first_trigger_step")
+        if first is not None:
+            rec["post_handoff_steps"] = rec["steps"] - first - rec.get("recovery_steps", 0)
+    rec["wall_s"] = round(time.perf_counter() - t0, 3)
+    return rec
+
+
+def measure_phases(policy: str, episodes: int, seed_start: int, skills: list[str]) -> dict:
+    """Pre-contact and carry phase lengths per skill over clean rollouts (successes only),
+    merged into ``perturb_phases.json`` under the policy's name."""
+    from tqdm import tqdm
+
+    from corevla.bench.controllers import make_controller
+    from corevla.envs.langswitch.env import LangSwitchEnv
+
+    env, ctl = LangSwitchEnv(), make_controller(policy)
+    phases, rates = {}, {}
+    with tqdm(total=episodes * len(skills), desc=f"phases {policy}", unit="ep") as bar:
+        for skill in skills:
+            ok = []
+            for seed in range(seed_start, seed_start + episodes):
+                _, _, r = clean_rollout(env, ctl, seed, skill)
+                if r["success"]:
+                    ok.append(r)
+                bar.update(1)
+            rates[skill] = len(ok) / episodes
+            pre = [r["first_move"] for r in ok if r["first_move"] is not None]
+            carry = [r["release"] - r["lift"] for r in ok if r["lift"] is not None and r["release"] is not None]
+            phases[skill] = {k: int(min(v)) for k, v in (("pre_contact", pre), ("carry", carry)) if v}
+    env.close()
+    table = json.loads(P.PHASES_FILE.read_text()) if P.PHASES_FILE.exists() else {}
+    entry = table.get(policy, {})
+    table[policy] = dict(phases={**entry.get("phases", {}), **phases},
+                         success_rate={**entry.get("success_rate", {}), **rates}, episodes=episodes,
+                         seeds=[seed_start, seed_start + episodes - 1], date=str(date.today()))
+    P.PHASES_FILE.write_text(json.dumps(table, indent=2, sort_keys=True) + "\n")
+    return table[policy]
+
+
+# ------------------------------------------------------------------ the table
+def episode_id(policy: str, method: str, task: str, timing: str, seed: int) -> str:
+    return f"langswitch-perturb/{policy}/{method}/{task}/{timing}/{seed}"
+
+
+def run_seed(worker, task: dict) -> dict:
+    """Worker side of one (cell, seed): the clean reference, then every method, bare first."""
+    from corevla.bench.runner import json_safe
+    from corevla.runtime import cpu_capability
+
+    policy, methods = task["policy"], task["methods"]
+    spec = P.make_perturb_spec(task["seed"], task["task"], task["timing"], task["phases"])
+    env = worker._env(task.get("camera_size", 128))
+    # the clean reference is what CoRe's policy does unperturbed: K samples, sample 0 executed
+    clean_ctl = worker._latent_controller(policy, CoReConfig().detection_samples)
+    clean_q, clean_objects, clean_rec = clean_rollout(env, clean_ctl, spec.seed, spec.skill)
+    out = []
+    for m in methods:
+        ctl = worker._controller(policy, m, task.get("bank") if m != "bare" else None)
+        rec = run_perturbed_episode(env, ctl, spec, m, clean_reference=None if m == "bare" else (clean_q, clean_objects))
+        if rec["policy"] != policy:
+            rec["policy_name"], rec["policy"] = rec["policy"], policy
+        rec.update(episode_id=episode_id(policy, m, spec.task, spec.timing, spec.seed), clean_success=clean_rec["success"],
+                   clean_steps=clean_rec["steps"], cpu_capability=cpu_capability())
+        out.append(json_safe(rec))
+        if m == "bare" and not rec["valid"]:
+            break  # invalid for every method alike
+    return {"records": out}
+
+
+def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings: list[str], episodes: int, out,
+                     workers: int = 1, bank=None, seed_start: int = 0, seed_stop: int = 400) -> list[dict]:
+    """Scan seeds upward per cell until ``episodes`` are valid (bare decides), every method
+    on each; resumable: records already in ``out/results.jsonl`` are kept and not rerun."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from corevla.bench.runner import make_pool
+    from corevla.bench.store import ResultStore
+
+    if not methods or methods[0] != "bare":
+        raise ValueError(f"methods must start with bare, whose episode decides validity (got {methods})")
+    for t in tasks:
+        P.parse_task(t)
+    phases = P.load_phases(policy)
+    for t in tasks:  # fail now, not in a worker, when a phase is missing
+        P.make_perturb_spec(seed_start, t, timings[0], phases)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = ResultStore(out / "results.jsonl")
+    store.repair_tail()
+    have = {r["episode_id"]: r for r in store.records()}
+    cells = [(t, tm) for t in tasks for tm in timings]
+
+    def bare_of(t, tm, s):
+        return have.get(episode_id(policy, "bare", t, tm, s))
+
+    def done(t, tm, s):  # every method stored, or bare invalid
+        b = bare_of(t, tm, s)
+        return b is not None and (not b["valid"] or all(episode_id(policy, m, t, tm, s) in have for m in methods))
+
+    nxt = {c: seed_start for c in cells}
+    pool = make_pool("local", workers)
+    total = episodes * len(cells)
+    bar = tqdm(total=total, desc="perturbed episodes", unit="seed")
+    try:
+        while True:
+            batch = []
+            for c in cells:
+                valid = sum(1 for s in range(seed_start, nxt[c]) if (b := bare_of(*c, s)) is not None and b["valid"])
+                need = episodes - valid
+                while need > 0 and nxt[c] < seed_stop:
+                    s = nxt[c]
+                    nxt[c] += 1
+                    if not done(*c, s):
+                        batch.append(dict(kind="perturbed", tid=f"{c[0]}/{c[1]}/{s}", policy=policy, methods=methods,
+                                          task=c[0], timing=c[1], seed=s, phases=phases,
+                                          bank=str(bank) if bank else None))
+                        need -= 1
+                    elif bare_of(*c, s)["valid"]:
+                        need -= 1
+            bar.n = min(total, sum(1 for r in have.values() if r["method"] == "bare" and r["valid"]))
+            bar.refresh()
+            if not batch:
+                break
+            errors = []
+
+            def on_result(task, payload):
+                for rec in payload["records"]:
+                    have[rec["episode_id"]] = store.append(rec)
+                if payload["records"][0]["valid"]:
+                    bar.update(1)
+
+            def on_error(task, tb):
+                errors.append(f"{task['tid']}: {str(tb)[-600:]}")
+
+            pool.map(batch, on_result, on_error)
+            if errors:
+                raise RuntimeError(f"{len(errors)} seeds raised (nothing stored for them):\n" + "\n".join(errors[:5]))
+    finally:
+        bar.close()
+        pool.close()
+    recs = list(have.values())
+    (out / "table.md").write_text(table_markdown(recs, methods, tasks, timings))
+    plot_timing(recs, methods, tasks, timings, out / "success_by_timing.png")
+    return recs
+
+
+def paired_success(recs: list[dict], methods: list[str], task: str, timing: str) -> dict[str, list[bool]]:
+    """Per method, the outcomes on the seeds where every method's episode is valid."""
+    by = {(r["method"], r["seed"]): r for r in recs if r["task"] == task and r["timing"] == timing}
+    seeds = sorted({s for (m, s), r in by.items() if m == "bare" and r["valid"]})
+    seeds = [s for s in seeds if all((m, s) in by and by[(m, s)]["valid"] for m in methods)]
+    return {m: [bool(by[(m, s)]["success"]) for s in seeds] for m in methods}
+
+
+def plot_timing(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str], path) -> str:
+    """Success per injection timing, one panel per family, one line per method (the
+    paper's "Effect of injection timing" figure), over the paired seeds of every task."""
+    from corevla.bench.plots import _PNG_META, _plt
+
+    plt = _plt()
+    fams = [f for f in P.FAMILIES if any(P.parse_task(t)[1] == f for t in tasks)]
+    fig, axes = plt.subplots(1, len(fams), figsize=(4.2 * len(fams), 3.4), squeeze=False)
+    for ax, fam in zip(axes[0], fams):
+        mine = [t for t in tasks if P.parse_task(t)[1] == fam]
+        for m in methods:
+            ys = []
+            for tm in timings:
+                ok = [x for t in mine for x in paired_success(recs, methods, t, tm)[m]]
+                ys.append(100.0 * sum(ok) / len(ok) if ok else np.nan)
+            ax.plot(timings, ys, marker="o", label=m)
+        ax.set_title(f"{P.FAMILIES[fam]} ({', '.join(P.parse_task(t)[0] for t in mine)})")
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("success (%)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, metadata=_PNG_META)
+    plt.close(fig)
+    return str(path)
+
+
+def table_markdown(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> str:
+    """Success (%) per task and timing, per method, over the seeds every method ran validly."""
+    head = "| task | " + " | ".join(f"{tm}" for tm in timings) + " | mean |"
+    lines = [f"Post-perturbation success (%), paired seeds; cells: {', '.join(methods)} (n)", "", head,
+             "|---|" + "---|" * (len(timings) + 1)]
+    for t in tasks:
+        for m in methods:
+            vals = []
+            cells = []
+            for tm in timings:
+                ok = paired_success(recs, methods, t, tm)[m]
+                rate = 100.0 * sum(ok) / len(ok) if ok else float("nan")
+                vals.append(rate)
+                cells.append(f"{rate:.0f} ({len(ok)})" if ok else "-")
+            mean = np.nanmean(vals) if any(np.isfinite(vals)) else float("nan")
+            lines.append(f"| {t} {m} | " + " | ".join(cells) + f" | {mean:.1f} |")
+    lines += ["", *recovery_summary(recs, methods, tasks, timings)]
+    return "\n".join(lines) + "\n"
+
+
+def recovery_summary(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> list[str]:
+    """Per method over the paired episodes: success per family and overall, and for the
+    recovery methods what the recoveries did (anchor before the perturbation, objects
+    restored, triggers before the perturbation, planning time)."""
+    by = {(r["method"], r["task"], r["timing"], r["seed"]): r for r in recs}
+    out = ["| method | " + " | ".join(P.FAMILIES[f] for f in P.FAMILIES) + " | all | episodes | recoveries / ep | "
+           "anchored before the perturbation | restored / ep | triggers before the perturbation | planning median s |",
+           "|---|" + "---|" * (len(P.FAMILIES) + 7)]
+    for m in methods:
+        eps, fam_ok = [], {f: [] for f in P.FAMILIES}
+        for t in tasks:
+            fam = P.parse_task(t)[1]
+            for tm in timings:
+                paired = paired_success(recs, methods, t, tm)
+                seeds = sorted(s for (mm, tt, ti, s), r in by.items() if mm == "bare" and tt == t and ti == tm)
+                mine = [by[(m, t, tm, s)] for s in seeds if (m, t, tm, s) in by
+                        and all((x, t, tm, s) in by and by[(x, t, tm, s)]["valid"] for x in methods)]
+                fam_ok[fam] += paired[m]
+                eps += mine
+        rec = [x for e in eps for x in e.get("recoveries") or []]
+        before = [x for e in eps for x in e.get("recoveries") or [] if x["anchor_step"] < (e["perturb_step"] or 0)]
+        early = [x for e in eps for x in e.get("recoveries") or [] if x["trigger_step"] <= (e["perturb_step"] or 0)]
+        ok = [e["success"] for e in eps]
+        cells = [f"{100.0 * np.mean(v):.1f}" if v else "-" for v in fam_ok.values()]
+        if m == "bare":
+            extra = ["-"] * 5
+        else:
+            plan = [x["planning_s"] for x in rec]
+            extra = [f"{len(rec) / max(len(eps), 1):.2f}", f"{len(before)} of {len(rec)}",
+                     f"{sum(e.get('n_restored', 0) for e in eps) / max(len(eps), 1):.2f}", str(len(early)),
+                     f"{np.median(plan):.2f}" if plan else "-"]
+        out.append(f"| {m} | " + " | ".join(cells) + f" | {100.0 * np.mean(ok) if ok else float('nan'):.1f} | "
+                   f"{len(eps)} | " + " | ".join(extra) + " |")
+    return out

@@ -1,0 +1,121 @@
+"""Perturbed LangSwitch episodes (corevla.bench.perturbation) on the real simulator: the
+clean reference, the validity rules, and CoRe's unchanged-instruction recovery with the
+stand-in policy."""
+
+import numpy as np
+import pytest
+
+from corevla.bench.perturbation import clean_rollout, run_perturbed_episode, table_markdown
+from corevla.envs.langswitch import perturb as P
+from corevla.envs.langswitch.pairs import draw_instructions
+
+pytestmark = [pytest.mark.sim]
+
+
+@pytest.fixture(scope="module")
+def env():
+    from corevla.envs.langswitch.env import LangSwitchEnv
+
+    e = LangSwitchEnv(camera_size=128)
+    yield e
+    e.close()
+
+
+def test_the_clean_reference_is_the_configuration_before_every_step(env):
+    from corevla.bench.controllers import ExpertController
+
+    q, objects, rec = clean_rollout(env, ExpertController(), 4, "pick")
+    assert rec["success"] and q.shape == (rec["steps"], 7) and set(objects) == set(env.layout.colors)
+    assert all(v.shape == (rec["steps"], 7) for v in objects.values())
+    env.reset(4, draw_instructions(4, "pick")[0])
+    assert np.allclose(q[0, :6], env.qpos()[:6])  # before step 0: the reset configuration
+    # the target first moves when the expert grasps it, then rises and is released later
+    assert 0 < rec["first_move"] <= rec["lift"] < rec["release"] <= rec["steps"]
+
+
+def test_a_perturbation_that_never_fires_makes_the_episode_invalid(env):
+    from corevla.bench.controllers import ExpertController
+
+    ins = draw_instructions(4, "pick")[0]
+    late = P.PerturbSpec(4, "pick", "drop", "deep", ins, tick=10_000)
+    rec = run_perturbed_episode(env, ExpertController(), late)
+    assert not rec["valid"] and rec["invalid_reason"] == "perturbation never fired: the task finished first"
+    early = P.PerturbSpec(4, "pick", "displace", "shallow", ins, tick=8)
+    rec = run_perturbed_episode(env, ExpertController(), early)
+    assert rec["valid"] and rec["perturb_step"] == 8 and rec["perturb"]["object"] == ins.color
+
+
+def test_core_restores_a_displaced_cube_where_the_bare_policy_fails():
+    """pick+displace, mid timing, seed 0: the stand-in goes on to where the cube was and
+    fails; CoRe's detector fires, Eq. 4's second case anchors before the displacement
+    (the clean rollout's objects disagree from then on), the cube is put back and the
+    same frozen policy completes the task."""
+    from corevla.bench.demo import demo_policy
+    from corevla.bench.perturbation import run_seed
+    from corevla.bench.runner import EpisodeWorker
+
+    policy, key, bank, _ = demo_policy()
+    worker = EpisodeWorker()
+    try:
+        out = run_seed(worker, dict(policy=policy, methods=["bare", "core"], task="pick+displace", timing="mid",
+                                    seed=0, phases=P.load_phases(key), bank=str(bank)))["records"]
+    finally:
+        worker.close()
+    bare, core = out
+    assert bare["valid"] and core["valid"] and bare["perturb_step"] == core["perturb_step"] == 26
+    assert not bare["success"], "the bare policy should fail after the displacement"
+    assert core["success"], f"CoRe should recover: {core.get('recoveries')}"
+    rec = core["recoveries"][0]
+    target = core["perturb"]["object"]
+    assert rec["trigger_step"] > core["perturb_step"] > rec["anchor_step"]
+    assert rec["anchor_kind"] == "onset" and rec["trigger_reason"] in ("consec", "plateau")
+    assert rec["restore"] == [target] and target in rec["result"]["restored"]
+    assert core["false_triggers"] == 0 and core["clean_success"]
+
+
+def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
+    from corevla.bench.perturbation import plot_timing
+
+    def r(m, seed, ok, valid=True):
+        return dict(method=m, task="pick+drop", timing="mid", seed=seed, success=ok, valid=valid, perturb_step=20,
+                    recoveries=[] if m == "bare" else [dict(anchor_step=10, trigger_step=40, planning_s=0.5)],
+                    n_restored=0 if m == "bare" else 1)
+
+    recs = [r("bare", 0, False), r("core", 0, True), r("bare", 1, True), r("core", 1, False, valid=False),
+            r("bare", 2, False), r("core", 2, True)]
+    md = table_markdown(recs, ["bare", "core"], ["pick+drop"], ["mid"])
+    assert "| pick+drop bare | 0 (2) | 0.0 |" in md and "| pick+drop core | 100 (2) | 100.0 |" in md
+    # summary: seed 1 is left out for both; two core recoveries, both anchored before the drop
+    assert "| core | - | 100.0 | 100.0 | 2 | 1.00 | 2 of 2 | 1.00 | 0 | 0.50 |" in md
+    png = plot_timing(recs, ["bare", "core"], ["pick+drop"], ["mid"], tmp_path / "t.png")
+    assert (tmp_path / "t.png").stat().st_size > 1000 and png.endswith("t.png")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--tasks", "push+displace"], "displace does not apply to 'push'"),
+    (["--tasks", "pick+drop", "--method", "core"], "methods must start with bare"),
+])
+def test_the_command_refuses_what_it_cannot_run(tmp_path, args, message):
+    from corevla.bench.demo import demo_policy
+    from corevla.cli import main
+
+    policy = demo_policy()[0]
+    with pytest.raises(SystemExit, match=message):
+        main(["perturb", "run", "--policy", str(policy), "--out", str(tmp_path / "o"), *args])
+    assert not (tmp_path / "o" / "results.jsonl").exists()
+
+
+def test_a_clean_reference_of_the_wrong_shape_is_refused():
+    from corevla.bench.demo import demo_policy
+    from corevla.core import CoReController
+    from corevla.detect import load_bank
+    from corevla.policy.registry import load_policy
+
+    policy, _, bank, _ = demo_policy()
+    ctl = CoReController(load_policy(policy), load_bank(bank))
+    with pytest.raises(ValueError, match=r"\[T >= 1, 7\]"):
+        ctl.set_clean_reference(np.zeros((10, 6)))
+    with pytest.raises(ValueError, match="must be \\[T=10, 7\\]"):
+        ctl.set_clean_reference(np.zeros((10, 7)), {"red": np.zeros((9, 7))})
+    with pytest.raises(ValueError, match="finite"):
+        ctl.set_clean_reference(np.full((10, 7), np.nan))
