@@ -119,3 +119,36 @@ def test_a_clean_reference_of_the_wrong_shape_is_refused():
         ctl.set_clean_reference(np.zeros((10, 7)), {"red": np.zeros((9, 7))})
     with pytest.raises(ValueError, match="finite"):
         ctl.set_clean_reference(np.full((10, 7), np.nan))
+
+
+def test_phases_are_measured_from_clean_successes_and_merged(tmp_path, monkeypatch):
+    from corevla.bench.perturbation import measure_phases
+
+    table = tmp_path / "perturb_phases.json"
+    table.write_text('{"expert": {"phases": {"stack": {"carry": 7}}}}')
+    monkeypatch.setattr(P, "PHASES_FILE", table)
+    entry = measure_phases("expert", 1, 4, ["pick"])
+    pick = entry["phases"]["pick"]
+    assert entry["success_rate"] == {"pick": 1.0} and entry["phases"]["stack"] == {"carry": 7}  # kept
+    assert 0 < pick["pre_contact"] < 600 and 0 < pick["carry"] < 600
+    assert P.load_phases("expert")["pick"] == pick
+
+
+def test_a_method_added_later_runs_only_its_own_episodes(tmp_path):
+    """``corevla perturb run`` resumes: a second call with one more method keeps every
+    stored record and adds that method's episode on the seed already scanned."""
+    from corevla.bench.demo import demo_policy
+    from corevla.bench.perturbation import run_perturbation
+    from corevla.bench.store import ResultStore
+
+    _, policy, bank, _ = demo_policy()  # the key the phase table knows it by (as `corevla perturb run --policy`)
+    kw = dict(tasks=["pick+displace"], timings=["mid"], episodes=1, out=tmp_path, bank=bank)
+    first = run_perturbation(policy, ["bare"], **kw)
+    assert [r["method"] for r in first] == ["bare"] and first[0]["valid"] and first[0]["seed"] == 0
+    lines = (tmp_path / "results.jsonl").read_bytes()
+    both = run_perturbation(policy, ["bare", "core"], **kw)
+    assert sorted(r["method"] for r in both) == ["bare", "core"]
+    assert (tmp_path / "results.jsonl").read_bytes().startswith(lines)  # the bare record was not rerun
+    assert len(ResultStore(tmp_path / "results.jsonl").records()) == 2
+    assert "| pick+displace core | 100 (1) |" in (tmp_path / "table.md").read_text()
+    assert (tmp_path / "success_by_timing.png").is_file()

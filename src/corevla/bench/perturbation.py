@@ -206,7 +206,8 @@ def episode_id(policy: str, method: str, task: str, timing: str, seed: int) -> s
 
 
 def run_seed(worker, task: dict) -> dict:
-    """Worker side of one (cell, seed): the clean reference, then every method, bare first."""
+    """Worker side of one (cell, seed): the clean reference, then each method of the task
+    (bare first when it is among them; its invalid episode ends the seed)."""
     from corevla.bench.runner import json_safe
     from corevla.runtime import cpu_capability
 
@@ -233,7 +234,8 @@ def run_seed(worker, task: dict) -> dict:
 def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings: list[str], episodes: int, out,
                      workers: int = 1, bank=None, seed_start: int = 0, seed_stop: int = 400) -> list[dict]:
     """Scan seeds upward per cell until ``episodes`` are valid (bare decides), every method
-    on each; resumable: records already in ``out/results.jsonl`` are kept and not rerun."""
+    on each; resumable: records already in ``out/results.jsonl`` are kept and not rerun, so
+    a method added later runs on the seeds already scanned."""
     from pathlib import Path
 
     from tqdm import tqdm
@@ -276,7 +278,8 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
                     s = nxt[c]
                     nxt[c] += 1
                     if not done(*c, s):
-                        batch.append(dict(kind="perturbed", tid=f"{c[0]}/{c[1]}/{s}", policy=policy, methods=methods,
+                        todo = [m for m in methods if episode_id(policy, m, *c, s) not in have]
+                        batch.append(dict(kind="perturbed", tid=f"{c[0]}/{c[1]}/{s}", policy=policy, methods=todo,
                                           task=c[0], timing=c[1], seed=s, phases=phases,
                                           bank=str(bank) if bank else None))
                         need -= 1
@@ -291,7 +294,8 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
             def on_result(task, payload):
                 for rec in payload["records"]:
                     have[rec["episode_id"]] = store.append(rec)
-                if payload["records"][0]["valid"]:
+                b = bare_of(task["task"], task["timing"], task["seed"])
+                if b is not None and b["valid"] and "bare" in task["methods"]:
                     bar.update(1)
 
             def on_error(task, tb):
