@@ -152,8 +152,9 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
     if a.out is None:
         raise ValueError("--out is required")
     methods = _csv(a.method)
-    bank = a.bank or (default_bank(a.policy) if any(m != "bare" for m in methods) else None)
-    if bank is None and any(m != "bare" for m in methods):
+    recovery = [m for m in methods if m not in ("bare", perturbation.BARE_AS_CORE)]
+    bank = a.bank or (default_bank(a.policy) if recovery else None)
+    if bank is None and recovery:
         raise ValueError(f"{a.method} needs a detection bank: pass --bank or make one with `corevla calibrate`")
     perturbation.run_perturbation(a.policy, methods, _csv(a.tasks), _csv(a.timings), a.episodes, Path(a.out),
                                   workers=a.workers, bank=bank, seed_start=a.seed_start,
@@ -297,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
     pt = sub.add_parser("perturb", help="physical perturbations on LangSwitch: measure phases, run bare vs CoRe")
     pt.add_argument("what", choices=["phases", "run"])
     pt.add_argument("--policy", default="minivla")
-    pt.add_argument("--method", default="bare,core", help="comma list starting with bare (it decides validity)")
+    pt.add_argument("--method", default="bare,core",
+                    help="comma list starting with bare (it decides validity): bare, bare-k8 (the policy queried as "
+                         "CoRe queries it, K=8, sample 0 executed), a CoRe variant (core, core+oracle, ...)")
     pt.add_argument("--tasks", default="pick+displace,place+displace,pick+drop,place+drop",
                     help="comma list of SKILL+FAMILY, families displace (pick, place, stack) and drop (pick, place, stack)")
     pt.add_argument("--timings", default="shallow,mid,deep")

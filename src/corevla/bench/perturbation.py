@@ -29,6 +29,9 @@ from corevla.envs.langswitch import perturb as P
 from corevla.envs.langswitch.env import GRIPPER_OPEN
 from corevla.envs.langswitch.pairs import make_spec
 
+# the bare policy queried as CoRe queries it (K samples, the first executed): its episode is
+# CoRe's up to CoRe's first trigger, so bare-k8 vs core isolates what the recovery adds
+BARE_AS_CORE = "bare-k8"
 INJECTION_STREAM = 0x9E27  # the injection's own generator: default_rng([seed, INJECTION_STREAM])
 
 
@@ -219,12 +222,16 @@ def run_seed(worker, task: dict) -> dict:
     clean_q, clean_objects, clean_rec = clean_rollout(env, clean_ctl, spec.seed, spec.skill)
     out = []
     for m in methods:
-        ctl = worker._controller(policy, m, task.get("bank") if m != "bare" else None)
-        rec = run_perturbed_episode(env, ctl, spec, m, clean_reference=None if m == "bare" else (clean_q, clean_objects))
+        if m == BARE_AS_CORE:
+            ctl = clean_ctl
+        else:
+            ctl = worker._controller(policy, m, task.get("bank") if m != "bare" else None)
+        clean = None if m in ("bare", BARE_AS_CORE) else (clean_q, clean_objects)
+        rec = run_perturbed_episode(env, ctl, spec, m, clean_reference=clean)
         if rec["policy"] != policy:
             rec["policy_name"], rec["policy"] = rec["policy"], policy
-        rec.update(episode_id=episode_id(policy, m, spec.task, spec.timing, spec.seed), clean_success=clean_rec["success"],
-                   clean_steps=clean_rec["steps"], cpu_capability=cpu_capability())
+        rec.update(episode_id=episode_id(policy, m, spec.task, spec.timing, spec.seed),
+                   clean_success=clean_rec["success"], clean_steps=clean_rec["steps"], cpu_capability=cpu_capability())
         out.append(json_safe(rec))
         if m == "bare" and not rec["valid"]:
             break  # invalid for every method alike
@@ -266,8 +273,7 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
 
     nxt = {c: seed_start for c in cells}
     pool = make_pool("local", workers)
-    total = episodes * len(cells)
-    bar = tqdm(total=total, desc="perturbed episodes", unit="seed")
+    rounds = 0
     try:
         while True:
             batch = []
@@ -285,27 +291,25 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
                         need -= 1
                     elif bare_of(*c, s)["valid"]:
                         need -= 1
-            bar.n = min(total, sum(1 for r in have.values() if r["method"] == "bare" and r["valid"]))
-            bar.refresh()
             if not batch:
                 break
+            rounds += 1
             errors = []
+            bar = tqdm(total=len(batch), desc=f"perturbed seeds, round {rounds}", unit="seed")
 
             def on_result(task, payload):
                 for rec in payload["records"]:
                     have[rec["episode_id"]] = store.append(rec)
-                b = bare_of(task["task"], task["timing"], task["seed"])
-                if b is not None and b["valid"] and "bare" in task["methods"]:
-                    bar.update(1)
+                bar.update(1)
 
             def on_error(task, tb):
                 errors.append(f"{task['tid']}: {str(tb)[-600:]}")
 
             pool.map(batch, on_result, on_error)
+            bar.close()
             if errors:
                 raise RuntimeError(f"{len(errors)} seeds raised (nothing stored for them):\n" + "\n".join(errors[:5]))
     finally:
-        bar.close()
         pool.close()
     recs = list(have.values())
     (out / "table.md").write_text(table_markdown(recs, methods, tasks, timings))
@@ -392,7 +396,7 @@ def recovery_summary(recs: list[dict], methods: list[str], tasks: list[str], tim
         early = [x for e in eps for x in e.get("recoveries") or [] if x["trigger_step"] <= (e["perturb_step"] or 0)]
         ok = [e["success"] for e in eps]
         cells = [f"{100.0 * np.mean(v):.1f}" if v else "-" for v in fam_ok.values()]
-        if m == "bare":
+        if m in ("bare", BARE_AS_CORE):
             extra = ["-"] * 5
         else:
             plan = [x["planning_s"] for x in rec]

@@ -90,12 +90,12 @@ def parse_task(task: str) -> tuple[str, str]:
     return skill, family
 
 
-def perturb_tick(timing: str, phase_len: int) -> int:
-    """Injection tick: the timing fraction of the calibrated phase (at least MIN_TICK for
-    the pre-contact phase, as the switch tick; 1 for the carry phase)."""
+def perturb_tick(timing: str, phase_len: int, floor: int = 1) -> int:
+    """Injection tick: the timing fraction of the calibrated phase, at least ``floor``
+    (MIN_TICK for the pre-contact phase, as the switch tick has)."""
     if timing not in TIMINGS:
         raise PerturbationError(f"unknown timing {timing!r}; valid timings: {', '.join(TIMINGS)}")
-    return math.floor(TIMINGS[timing] * phase_len)
+    return max(floor, math.floor(TIMINGS[timing] * phase_len))
 
 
 def load_phases(policy: str) -> dict[str, dict[str, int]]:
@@ -114,8 +114,7 @@ def make_perturb_spec(seed: int, task: str, timing: str, phases: dict[str, dict[
     length = phases.get(skill, {}).get(key)
     if length is None:
         raise PerturbationError(f"no {key} phase of {skill} measured (the policy never completed it cleanly)")
-    tick = perturb_tick(timing, length)
-    tick = max(MIN_TICK, tick) if family == "displace" else max(1, tick)
+    tick = perturb_tick(timing, length, MIN_TICK if family == "displace" else 1)
     return PerturbSpec(seed, skill, family, timing, old, tick)
 
 
