@@ -141,8 +141,23 @@ def cmd_perturb(a: argparse.Namespace) -> int:
 
 def _cmd_perturb(a: argparse.Namespace) -> int:
     from corevla.bench import perturbation
+    from corevla.bench.demo import PERTURB_DEMO
     from corevla.bench.runner import worker_setup
 
+    demo = a.what == "demo"  # defaults per subcommand
+    if a.seed_start is None:
+        a.seed_start = 2000 if a.what == "phases" else PERTURB_DEMO[2] if demo else 0
+    a.tasks = a.tasks or (PERTURB_DEMO[0] if demo else "pick+displace,place+displace,pick+drop,place+drop")
+    a.timings = a.timings or (PERTURB_DEMO[1] if demo else "shallow,mid,deep")
+
+    if a.what == "demo":
+        from corevla.bench.demo import run_perturb_demo
+
+        task = _csv(a.tasks)[0]
+        path = run_perturb_demo(Path(a.out or "out/perturb_demo"), task=task, timing=_csv(a.timings)[0],
+                                seed=a.seed_start, policy=a.policy, bank=a.bank)
+        print(f"perturbation demo written to {path} (video: {path.parent / 'side_by_side.mp4'})")
+        return 0
     if a.what == "phases":
         worker_setup()  # the phases are measured as the eval workers run the policy
         print(json.dumps(perturbation.measure_phases(a.policy, a.episodes, a.seed_start, _csv(a.skills)), indent=2))
@@ -295,18 +310,21 @@ def main(argv: list[str] | None = None) -> int:
 
     from corevla.bench.demo import DEMO_PAIR, DEMO_SEED, DEMO_TIMING
 
-    pt = sub.add_parser("perturb", help="physical perturbations on LangSwitch: measure phases, run bare vs CoRe")
-    pt.add_argument("what", choices=["phases", "run"])
+    pt = sub.add_parser("perturb", help="physical perturbations on LangSwitch: measure phases, run bare vs CoRe, demo")
+    pt.add_argument("what", choices=["phases", "run", "demo"],
+                    help="demo: one episode (the first of --tasks and --timings, seed --seed-start), video and HTML")
     pt.add_argument("--policy", default="minivla")
     pt.add_argument("--method", default="bare,core",
                     help="comma list starting with bare (it decides validity): bare, bare-k8 (the policy queried as "
                          "CoRe queries it, K=8, sample 0 executed), a CoRe variant (core, core+oracle, ...)")
-    pt.add_argument("--tasks", default="pick+displace,place+displace,pick+drop,place+drop",
-                    help="comma list of SKILL+FAMILY, families displace (pick, place, stack) and drop (pick, place, stack)")
-    pt.add_argument("--timings", default="shallow,mid,deep")
+    pt.add_argument("--tasks", default=None,
+                    help="comma list of SKILL+FAMILY, families displace (pick, place, stack) and drop (pick, place, "
+                         "stack); default: run pick+displace,place+displace,pick+drop,place+drop, demo pick+displace")
+    pt.add_argument("--timings", default=None, help="comma list; default: run shallow,mid,deep, demo mid")
     pt.add_argument("--episodes", type=int, default=20, help="run: valid seeds per cell; phases: clean rollouts per skill")
     pt.add_argument("--skills", default="pick,place,stack", help="phases: skills to measure")
-    pt.add_argument("--seed-start", type=int, default=None, help="default: 0 for run, 2000 for phases (as mincomp)")
+    pt.add_argument("--seed-start", type=int, default=None,
+                    help="default: 0 for run and demo (its episode's seed), 2000 for phases (as mincomp)")
     pt.add_argument("--seed-scan", type=int, default=400)
     pt.add_argument("--workers", type=int, default=1)
     pt.add_argument("--bank", default=None)
@@ -378,8 +396,6 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in PASSTHROUGH:  # these own their argument parsers
         return PASSTHROUGH[argv[0]](argparse.Namespace(), argv[1:])
     a = p.parse_args(argv)
-    if a.cmd == "perturb" and a.seed_start is None:
-        a.seed_start = 2000 if a.what == "phases" else 0
     return a.fn(a)
 
 

@@ -152,3 +152,18 @@ def test_a_method_added_later_runs_only_its_own_episodes(tmp_path):
     assert len(ResultStore(tmp_path / "results.jsonl").records()) == 2
     assert "| pick+displace core | 100 (1) |" in (tmp_path / "table.md").read_text()
     assert (tmp_path / "success_by_timing.png").is_file()
+
+
+@pytest.mark.slow
+def test_the_perturbation_demo_shows_bare_failing_and_core_recovering(tmp_path):
+    """``corevla perturb demo`` (about 45 s): the video, the imagined frames, the page, and
+    the records of the demo episode, where the policy queried as CoRe queries it fails."""
+    import json
+
+    from corevla.bench.demo import run_perturb_demo
+
+    page = run_perturb_demo(tmp_path)
+    bare, core = (json.loads((tmp_path / f).read_text()) for f in ("bare.json", "core.json"))
+    assert not bare["success"] and core["success"] and bare["perturb_step"] == core["perturb_step"]
+    assert (tmp_path / "side_by_side.mp4").stat().st_size > 10_000 and list(tmp_path.glob("recovery0_imagined.png"))
+    assert "object-displace perturbation fires at policy step 26" in page.read_text()

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 DEMO_PAIR, DEMO_TIMING, DEMO_SEED = "place-push", "shallow", 2019  # docs/results.md, session 38: bare fails, CoRe recovers
+PERTURB_DEMO = ("pick+displace", "mid", 0)  # results/perturb_s33_s47: bare and bare-k8 fail, CoRe recovers
 
 
 def demo_policy(policy: str = "minivla", bank: str | Path | None = None) -> tuple[str, str, Path | None, str]:
@@ -57,9 +58,11 @@ def _frame(env, label: str, phase: str) -> np.ndarray:
     return frame
 
 
-def _rollout(env, controller, spec, method: str, every: int):
+def _rollout(env, controller, spec, method: str, every: int, run=None):
+    """``run`` (default: ``run_episode``) with a hook that keeps every ``every``-th frame."""
     from corevla.bench.episode import run_episode
 
+    run = run or run_episode
     frames: list[np.ndarray] = []
 
     def hook(e, step):
@@ -67,7 +70,7 @@ def _rollout(env, controller, spec, method: str, every: int):
             phase = "CoRe: recovering" if getattr(controller, "in_recovery", False) else "policy"
             frames.append(_frame(e, f"{method}  t={step:3d}  {e.instruction.text}", phase))
 
-    rec = run_episode(env, controller, spec, method=method, on_step=hook)
+    rec = run(env, controller, spec, method=method, on_step=hook)
     frames.append(_frame(env, f"{method}  t={rec['steps']:3d}  success={rec['success']}", "end"))
     return rec, frames
 
@@ -100,13 +103,15 @@ def _score_plot(core, spec, out: Path) -> Path | None:
     tr = EpisodeTrace(
         name=f"{spec.task} {spec.timing} seed {spec.seed} (CoRe)", kind=detector.kind,
         scores=np.array([r.score for r in hist]), thresholds=np.array([r.threshold for r in hist]),
-        tasks=tuple(r.task for r in hist), switch_query=core.switch_query,
+        tasks=tuple(r.task for r in hist),
+        switch_query=core.switch_query if core.switch_query is not None else core.perturb_query,
         events=tuple(r.event for r in hist if r.event is not None),
     )
     return plot_scores([tr], out / "scores.png")
 
 
-def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path | None, note: str = "") -> Path:
+def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path | None, note: str = "",
+          headline: str | None = None) -> Path:
     def row(k):
         return f"<tr><td>{k}</td><td>{html.escape(str(bare.get(k)))}</td><td>{html.escape(str(core.get(k)))}</td></tr>"
 
@@ -122,8 +127,8 @@ def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path
 <style>body{{font-family:sans-serif;max-width:1100px;margin:auto}} img,video{{max-width:100%}}
 table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:3px 8px}}</style></head><body>
 <h1>CoRe demo: {html.escape(spec.task)} ({html.escape(str(spec.timing))}), seed {spec.seed}</h1>
-<p>Instruction <b>{html.escape(spec.old.text)}</b> switches to <b>{html.escape(spec.new.text)}</b> at policy step
-{spec.switch_tick}. Same frozen policy and seeds on both sides; left bare, right wrapped by CoRe.</p>
+<p>{headline or f"Instruction <b>{html.escape(spec.old.text)}</b> switches to <b>{html.escape(spec.new.text)}</b> at "
+     f"policy step {spec.switch_tick}. Same frozen policy and seeds on both sides; left bare, right wrapped by CoRe."}</p>
 {f"<p><i>{html.escape(note)}</i></p>" if note else ""}
 <video src="side_by_side.mp4" controls loop muted autoplay></video>
 <table><tr><th></th><th>bare</th><th>CoRe</th></tr>{row("success")}{row("steps")}{row("n_recoveries")}
@@ -199,3 +204,51 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
     (out / "core.json").write_text(json.dumps(core, indent=2, default=str))
     strips = [f for r in core.get("recoveries", []) for f in r.get("frames", [])]
     return _html(out, spec, bare, core, strips, plot, note)
+
+
+def run_perturb_demo(out: Path, task: str = PERTURB_DEMO[0], timing: str = PERTURB_DEMO[1],
+                     seed: int = PERTURB_DEMO[2], policy: str = "minivla", bank: str | Path | None = None,
+                     every: int = 3) -> Path:
+    """One physically perturbed episode (docs/perturbations.md), the policy queried as CoRe
+    queries it (bare-k8, left) and wrapped by CoRe (right): the same episode until CoRe's
+    first trigger. Writes the side-by-side video, the imagined frames, the score plot, the
+    two records and ``index.html`` to ``out``."""
+    from functools import partial
+
+    from corevla.bench.controllers import PolicyController
+    from corevla.bench.perturbation import clean_rollout, run_perturbed_episode
+    from corevla.bench.runner import worker_setup
+    from corevla.core import CoReController
+    from corevla.detect import load_bank
+    from corevla.envs.langswitch import perturb as P
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.policy.registry import load_policy
+
+    worker_setup()
+    policy, key, bank_path, note = demo_policy(policy, bank)
+    if bank_path is None or not Path(bank_path).is_file():
+        raise FileNotFoundError(f"no detection bank for {policy}: make one with `corevla calibrate --policy {policy}`")
+    spec = P.make_perturb_spec(seed, task, timing, P.load_phases(key))
+    out.mkdir(parents=True, exist_ok=True)
+    pol = load_policy(policy)
+    core_ctl = CoReController(pol, load_bank(bank_path))
+    env = LangSwitchEnv(camera_size=128, human_render=True)
+    k8 = PolicyController(pol, samples=core_ctl.config.detection_samples)
+    clean_q, clean_objects, _ = clean_rollout(env, k8, seed, spec.skill)
+    bare, f_bare = _rollout(env, k8, spec, "bare-k8", every, run_perturbed_episode)
+    core_ctl.frames_dir = out
+    core, f_core = _rollout(env, core_ctl, spec, "core", every,
+                            partial(run_perturbed_episode, clean_reference=(clean_q, clean_objects)))
+    env.close()
+    for old in out.glob("*.mp4"):
+        old.unlink()
+    _write_video(out / "side_by_side.mp4", _side_by_side(f_bare, f_core), every)
+    plot = _score_plot(core_ctl, spec, out)
+    (out / "bare.json").write_text(json.dumps(bare, indent=2, default=str))
+    (out / "core.json").write_text(json.dumps(core, indent=2, default=str))
+    strips = [f for r in core.get("recoveries", []) for f in r.get("frames", [])]
+    what = (f"the {P.FAMILIES[spec.family]} perturbation fires at policy step {bare['perturb_step']} "
+            f"({html.escape(json.dumps(bare['perturb']))})")
+    return _html(out, spec, bare, core, strips, plot, note, headline=f"Instruction <b>{html.escape(spec.old.text)}</b>; "
+                 f"{what}. Left: the policy queried as CoRe queries it (K = 8, sample 0 executed); right: the same "
+                 "policy wrapped by CoRe, which is told nothing of the perturbation.")

@@ -86,8 +86,9 @@ def clean_rollout(env, controller, seed: int, skill: str) -> tuple[np.ndarray, d
 
 
 def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "bare",
-                          clean_reference: tuple[np.ndarray, dict] | None = None) -> dict:
-    """One perturbed episode; the cap counts policy control steps, recovery motions excluded."""
+                          clean_reference: tuple[np.ndarray, dict] | None = None, on_step=None) -> dict:
+    """One perturbed episode; the cap counts policy control steps, recovery motions excluded.
+    ``on_step(env, step)`` runs after every control step (as in ``run_episode``)."""
     t0 = time.perf_counter()
     ins = spec.old
     rec = dict(
@@ -151,6 +152,8 @@ def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "b
         if not getattr(controller, "in_recovery", False):
             policy_steps += 1
         rec["steps"] = step + 1
+        if on_step is not None:
+            on_step(env, step)
         if ok:
             if not fired:
                 invalid("perturbation never fired: the task finished first")
