@@ -126,9 +126,9 @@ def find_anchor(
     paper does on LIBERO (delta then in metres). ``clean_displaced(frame)``, when given,
     also marks a frame as diverged when its objects are displaced from the clean
     rollout's (an Object Displace or a dropped cube leaves the arm on its clean path
-    while the scene is not). ``clean_under_new(frame)`` decides the
-    fallback: the most recent gated frame whose short rollout under the new instruction
-    stays in distribution.
+    while the scene is not). ``clean_under_new(frame)`` decides the fallback: the most
+    recent gated frame whose short rollout under the new instruction stays in
+    distribution.
     """
     if len(trace) == 0:
         raise ValueError("cannot anchor on an empty trace")

@@ -150,7 +150,7 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
     a.tasks = a.tasks or (PERTURB_DEMO[0] if demo else "pick+displace,place+displace,pick+drop,place+drop")
     a.timings = a.timings or (PERTURB_DEMO[1] if demo else "shallow,mid,deep")
 
-    if a.what == "demo":
+    if demo:
         from corevla.bench.demo import run_perturb_demo
 
         task = _csv(a.tasks)[0]

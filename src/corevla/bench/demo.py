@@ -9,6 +9,9 @@ same episode until CoRe's first trigger. Written to ``OUT/``:
   synthesized observations the frozen policy was rolled out on (base row, wrist row);
 - ``scores.png``: the suffix OOD score s_t against tau_k over the CoRe episode;
 - ``bare.json``, ``core.json``: the two episode records; ``index.html`` links everything.
+
+``corevla perturb demo`` (:func:`run_perturb_demo`) writes the same for one physically
+perturbed episode (docs/perturbations.md).
 """
 
 from __future__ import annotations
