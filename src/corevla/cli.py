@@ -173,7 +173,7 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
         raise ValueError(f"{a.method} needs a detection bank: pass --bank or make one with `corevla calibrate`")
     perturbation.run_perturbation(a.policy, methods, _csv(a.tasks), _csv(a.timings), a.episodes, Path(a.out),
                                   workers=a.workers, bank=bank, seed_start=a.seed_start,
-                                  seed_stop=a.seed_start + a.seed_scan)
+                                  seed_stop=a.seed_start + a.seed_scan, policy_server=a.policy_server)
     print((Path(a.out) / "table.md").read_text())
     return 0
 
@@ -328,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     pt.add_argument("--seed-scan", type=int, default=400)
     pt.add_argument("--workers", type=int, default=1)
     pt.add_argument("--bank", default=None)
+    pt.add_argument("--policy-server", default=None,
+                    help="run: ws://host:port of a `corevla serve`; every method queries it, --policy names the records")
     pt.add_argument("--out", default=None)
     pt.set_defaults(fn=cmd_perturb)
 

@@ -242,10 +242,13 @@ def run_seed(worker, task: dict) -> dict:
 
 
 def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings: list[str], episodes: int, out,
-                     workers: int = 1, bank=None, seed_start: int = 0, seed_stop: int = 400) -> list[dict]:
+                     workers: int = 1, bank=None, seed_start: int = 0, seed_stop: int = 400,
+                     policy_server: str | None = None) -> list[dict]:
     """Scan seeds upward per cell until ``episodes`` are valid (bare decides), every method
     on each; resumable: records already in ``out/results.jsonl`` are kept and not rerun, so
-    a method added later runs on the seeds already scanned."""
+    a method added later runs on the seeds already scanned. With ``policy_server``
+    (``ws://host:port`` of ``corevla serve``) every method queries that server, and
+    ``policy`` only names the records and keys the phase table."""
     from pathlib import Path
 
     from tqdm import tqdm
@@ -275,7 +278,7 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
         return b is not None and (not b["valid"] or all(episode_id(policy, m, t, tm, s) in have for m in methods))
 
     nxt = {c: seed_start for c in cells}
-    pool = make_pool("local", workers)
+    pool = make_pool("local", workers, policy_server=policy_server)
     rounds = 0
     try:
         while True:
