@@ -206,7 +206,7 @@ def measure_phases(policy: str, episodes: int, seed_start: int, skills: list[str
     return table[policy]
 
 
-# ------------------------------------------------------------------ the table
+# ------------------------------------------------------------------ the run and its table
 def episode_id(policy: str, method: str, task: str, timing: str, seed: int) -> str:
     return f"langswitch-perturb/{policy}/{method}/{task}/{timing}/{seed}"
 
