@@ -113,6 +113,17 @@ def _score_plot(core, spec, out: Path) -> Path | None:
     return plot_scores([tr], out / "scores.png")
 
 
+def _write_outputs(out: Path, spec, core_ctl, bare: dict, core: dict, f_bare, f_core, every: int):
+    """The side-by-side video, the score plot and both records; returns (plot, strips)."""
+    for old in out.glob("*.mp4"):
+        old.unlink()
+    _write_video(out / "side_by_side.mp4", _side_by_side(f_bare, f_core), every)
+    plot = _score_plot(core_ctl, spec, out)
+    (out / "bare.json").write_text(json.dumps(bare, indent=2, default=str))
+    (out / "core.json").write_text(json.dumps(core, indent=2, default=str))
+    return plot, [f for r in core.get("recoveries", []) for f in r.get("frames", [])]
+
+
 def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path | None, note: str = "",
           headline: str | None = None) -> Path:
     def row(k):
@@ -199,13 +210,7 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
     core_ctl.frames_dir = out
     core, f_core = _rollout(env, core_ctl, spec, "core", every)
     env.close()
-    for old in out.glob("*.mp4"):
-        old.unlink()
-    _write_video(out / "side_by_side.mp4", _side_by_side(f_bare, f_core), every)
-    plot = _score_plot(core_ctl, spec, out)
-    (out / "bare.json").write_text(json.dumps(bare, indent=2, default=str))
-    (out / "core.json").write_text(json.dumps(core, indent=2, default=str))
-    strips = [f for r in core.get("recoveries", []) for f in r.get("frames", [])]
+    plot, strips = _write_outputs(out, spec, core_ctl, bare, core, f_bare, f_core, every)
     return _html(out, spec, bare, core, strips, plot, note)
 
 
@@ -243,13 +248,7 @@ def run_perturb_demo(out: Path, task: str = PERTURB_DEMO[0], timing: str = PERTU
     core, f_core = _rollout(env, core_ctl, spec, "core", every,
                             partial(run_perturbed_episode, clean_reference=(clean_q, clean_objects)))
     env.close()
-    for old in out.glob("*.mp4"):
-        old.unlink()
-    _write_video(out / "side_by_side.mp4", _side_by_side(f_bare, f_core), every)
-    plot = _score_plot(core_ctl, spec, out)
-    (out / "bare.json").write_text(json.dumps(bare, indent=2, default=str))
-    (out / "core.json").write_text(json.dumps(core, indent=2, default=str))
-    strips = [f for r in core.get("recoveries", []) for f in r.get("frames", [])]
+    plot, strips = _write_outputs(out, spec, core_ctl, bare, core, f_bare, f_core, every)
     what = (f"the {P.FAMILIES[spec.family]} perturbation fires at policy step {bare['perturb_step']} "
             f"({html.escape(json.dumps(bare['perturb']))})")
     return _html(out, spec, bare, core, strips, plot, note, headline=f"Instruction <b>{html.escape(spec.old.text)}</b>; "
