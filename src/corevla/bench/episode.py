@@ -76,6 +76,12 @@ def run_episode(
     else:
         if spec.is_switch and not switched:
             rec.update(valid=False, invalid_reason="switch never fired: episode ended before the switch tick")
+    return finish_record(rec, controller, t0)
+
+
+def finish_record(rec: dict, controller: Controller, t0: float) -> dict:
+    """Add what the controller reports of the episode (CoRe: triggers, recoveries), the
+    post-handoff steps and the wall time to an episode record."""
     info = getattr(controller, "episode_info", None)
     if info is not None:
         rec.update(info())

@@ -24,6 +24,7 @@ from datetime import date
 
 import numpy as np
 
+from corevla.bench.episode import finish_record
 from corevla.config import CoReConfig
 from corevla.envs.langswitch import perturb as P
 from corevla.envs.langswitch.env import GRIPPER_OPEN
@@ -164,14 +165,7 @@ def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "b
         if not fired:
             invalid("perturbation never fired: " + ("the target was never lifted" if spec.family == "drop"
                                                     else "the episode ended first"))
-    info = getattr(controller, "episode_info", None)
-    if info is not None:
-        rec.update(info())
-        first = rec.get("first_trigger_step")
-        if first is not None:
-            rec["post_handoff_steps"] = rec["steps"] - first - rec.get("recovery_steps", 0)
-    rec["wall_s"] = round(time.perf_counter() - t0, 3)
-    return rec
+    return finish_record(rec, controller, t0)
 
 
 def measure_phases(policy: str, episodes: int, seed_start: int, skills: list[str]) -> dict:
@@ -220,9 +214,14 @@ def run_seed(worker, task: dict) -> dict:
     policy, methods = task["policy"], task["methods"]
     spec = P.make_perturb_spec(task["seed"], task["task"], task["timing"], task["phases"])
     env = worker._env(task.get("camera_size", 128))
-    # the clean reference is what CoRe's policy does unperturbed: K samples, sample 0 executed
+    # the clean reference is what CoRe's policy does unperturbed: K samples, sample 0 executed.
+    # It depends on (skill, seed) only, not on the family or timing: run it once per worker.
     clean_ctl = worker._latent_controller(policy, CoReConfig().detection_samples)
-    clean_q, clean_objects, clean_rec = clean_rollout(env, clean_ctl, spec.seed, spec.skill)
+    key = (policy, spec.skill, spec.seed, env.camera_size)
+    if key not in worker.clean_references:
+        q, objs, r = clean_rollout(env, clean_ctl, spec.seed, spec.skill)
+        worker.clean_references[key] = (q, objs, dict(success=r["success"], steps=r["steps"]))
+    clean_q, clean_objects, clean_rec = worker.clean_references[key]
     out = []
     for m in methods:
         if m == BARE_AS_CORE:
@@ -323,12 +322,17 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
     return recs
 
 
-def paired_success(recs: list[dict], methods: list[str], task: str, timing: str) -> dict[str, list[bool]]:
-    """Per method, the outcomes on the seeds where every method's episode is valid."""
+def paired_records(recs: list[dict], methods: list[str], task: str, timing: str) -> dict[str, list[dict]]:
+    """Per method, its records on the seeds where every method's episode is valid."""
     by = {(r["method"], r["seed"]): r for r in recs if r["task"] == task and r["timing"] == timing}
     seeds = sorted({s for (m, s), r in by.items() if m == "bare" and r["valid"]})
     seeds = [s for s in seeds if all((m, s) in by and by[(m, s)]["valid"] for m in methods)]
-    return {m: [bool(by[(m, s)]["success"]) for s in seeds] for m in methods}
+    return {m: [by[(m, s)] for s in seeds] for m in methods}
+
+
+def paired_success(recs: list[dict], methods: list[str], task: str, timing: str) -> dict[str, list[bool]]:
+    """Per method, the outcomes on the seeds where every method's episode is valid."""
+    return {m: [bool(r["success"]) for r in v] for m, v in paired_records(recs, methods, task, timing).items()}
 
 
 def plot_timing(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str], path) -> str:
@@ -382,7 +386,6 @@ def recovery_summary(recs: list[dict], methods: list[str], tasks: list[str], tim
     """Per method over the paired episodes: success per family and overall, and for the
     recovery methods what the recoveries did (anchor before the perturbation, objects
     restored, triggers before the perturbation, planning time)."""
-    by = {(r["method"], r["task"], r["timing"], r["seed"]): r for r in recs}
     out = ["| method | " + " | ".join(P.FAMILIES[f] for f in P.FAMILIES) + " | all | episodes | recoveries / ep | "
            "anchored before the perturbation | restored / ep | triggers before the perturbation | planning median s |",
            "|---|" + "---|" * (len(P.FAMILIES) + 7)]
@@ -391,11 +394,8 @@ def recovery_summary(recs: list[dict], methods: list[str], tasks: list[str], tim
         for t in tasks:
             fam = P.parse_task(t)[1]
             for tm in timings:
-                paired = paired_success(recs, methods, t, tm)
-                seeds = sorted(s for (mm, tt, ti, s), r in by.items() if mm == "bare" and tt == t and ti == tm)
-                mine = [by[(m, t, tm, s)] for s in seeds if (m, t, tm, s) in by
-                        and all((x, t, tm, s) in by and by[(x, t, tm, s)]["valid"] for x in methods)]
-                fam_ok[fam] += paired[m]
+                mine = paired_records(recs, methods, t, tm)[m]
+                fam_ok[fam] += [bool(e["success"]) for e in mine]
                 eps += mine
         rec = [x for e in eps for x in e.get("recoveries") or []]
         before = [x for e in eps for x in e.get("recoveries") or [] if x["anchor_step"] < (e["perturb_step"] or 0)]

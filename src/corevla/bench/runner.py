@@ -110,6 +110,8 @@ class EpisodeWorker:
         self.policy_server = policy_server
         self.env = None
         self.controllers: dict[tuple[str, str], object] = {}
+        # perturbed seeds' clean rollouts, by (policy, skill, seed, camera size) (bench.perturbation)
+        self.clean_references: dict[tuple, tuple] = {}
 
     def _env(self, camera_size: int):
         if self.env is None or self.env.camera_size != camera_size:
