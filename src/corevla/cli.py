@@ -318,8 +318,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma list starting with bare (it decides validity): bare, bare-k8 (the policy queried as "
                          "CoRe queries it, K=8, sample 0 executed), a CoRe variant (core, core+oracle, ...)")
     pt.add_argument("--tasks", default=None,
-                    help="comma list of SKILL+FAMILY, families displace (pick, place, stack) and drop (pick, place, "
-                         "stack); default: run pick+displace,place+displace,pick+drop,place+drop, demo pick+displace")
+                    help="comma list of SKILL+FAMILY, families displace, drop and rearrange (pick, place, stack) and "
+                         "collision (all five skills); default: run pick+displace,place+displace,pick+drop,place+drop, "
+                         "demo pick+displace")
     pt.add_argument("--timings", default=None, help="comma list; default: run shallow,mid,deep, demo mid")
     pt.add_argument("--episodes", type=int, default=20, help="run: valid seeds per cell; phases: clean rollouts per skill")
     pt.add_argument("--skills", default="pick,place,stack", help="phases: skills to measure")

@@ -173,6 +173,12 @@ class CoReController:
         """A physical perturbation happened (used only by the detection oracle)."""
         self.perturb_query = self.detector.t
 
+    def interrupt(self) -> None:
+        """Drop the chunk in flight (a collision knocked the arm off its path): the next
+        ``act`` queries the policy, and so the detector, at the current state."""
+        if self.recovery is None:
+            self.queue = []
+
     @property
     def in_recovery(self) -> bool:
         return self.recovery is not None

@@ -2,6 +2,8 @@
 clean reference, the validity rules, and CoRe's unchanged-instruction recovery with the
 stand-in policy."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -73,6 +75,51 @@ def test_core_restores_a_displaced_cube_where_the_bare_policy_fails():
     assert core["false_triggers"] == 0 and core["clean_success"]
 
 
+def test_a_collision_drives_the_arm_through_the_twist_then_the_policy_resumes(env):
+    """The knock replaces the controller for COLLISION_STEPS control steps, which are not
+    policy steps; the expert (an oracle that re-plans when interrupted) still finishes."""
+    from corevla.bench.controllers import ExpertController
+
+    ins = draw_instructions(4, "pick")[0]
+    spec = P.PerturbSpec(4, "pick", "collision", "shallow", ins, tick=20)
+    seen = []
+    rec = run_perturbed_episode(env, ExpertController(), spec, on_step=lambda e, s: seen.append(e.tcp_pose().p.copy()))
+    knock = rec["perturb"]
+    assert rec["valid"] and rec["perturb_step"] == 20 and rec["family"] == "arm-collision"
+    assert np.allclose(seen[19], knock["tcp_from"], atol=1e-3)  # after 20 policy steps
+    # the arm followed the twist: FK's knocked TCP within 1.5 cm once the 5 steps are done
+    assert np.linalg.norm(np.subtract(knock["tcp_after"], knock["tcp_to"])) < 0.015
+    assert np.linalg.norm(np.subtract(knock["tcp_after"], knock["tcp_from"])) > 0.03
+    assert rec["success"], "the expert re-plans from the knocked state"
+    short = run_perturbed_episode(env, ExpertController(), dataclasses.replace(spec, cap=30))
+    assert short["steps"] == 30 + P.COLLISION_STEPS and not short["success"]  # the cap counts policy steps
+
+
+def test_core_recovers_from_an_arm_collision_where_the_bare_policy_fails():
+    """pick+collision, mid timing, seed 0: the knock lifts the held cube's arm 13 cm off
+    its path and the stand-in never finishes; CoRe's detector fires, the anchor falls
+    before the grasp, the cube is put back where the anchor had it, and the same frozen
+    policy picks it."""
+    from corevla.bench.demo import demo_policy
+    from corevla.bench.perturbation import run_seed
+    from corevla.bench.runner import EpisodeWorker
+
+    policy, key, bank, _ = demo_policy()
+    worker = EpisodeWorker()
+    try:
+        out = run_seed(worker, dict(policy=policy, methods=["bare", "core"], task="pick+collision", timing="mid",
+                                    seed=0, phases=P.load_phases(key), bank=str(bank)))["records"]
+    finally:
+        worker.close()
+    bare, core = out
+    assert bare["valid"] and core["valid"] and bare["perturb"]["twist"] == core["perturb"]["twist"]
+    assert not bare["success"] and core["success"], core.get("recoveries")
+    rec = core["recoveries"][0]
+    assert rec["anchor_step"] < core["perturb_step"] < rec["trigger_step"]
+    target = core["perturb"]["held"][0]
+    assert target in rec["result"]["restored"] and core["false_triggers"] == 0
+
+
 def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
     from corevla.bench.perturbation import plot_timing
 
@@ -86,7 +133,7 @@ def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
     md = table_markdown(recs, ["bare", "core"], ["pick+drop"], ["mid"])
     assert "| pick+drop bare | 0 (2) | 0.0 |" in md and "| pick+drop core | 100 (2) | 100.0 |" in md
     # summary: seed 1 is left out for both; two core recoveries, both anchored before the drop
-    assert "| core | - | 100.0 | 100.0 | 2 | 1.00 | 2 of 2 | 1.00 | 0 | 0.50 |" in md
+    assert "| core | 100.0 | 100.0 | 2 | 1.00 | 2 of 2 | 1.00 | 0 | 0.50 |" in md  # the families run only
     png = plot_timing(recs, ["bare", "core"], ["pick+drop"], ["mid"], tmp_path / "t.png")
     assert (tmp_path / "t.png").stat().st_size > 1000 and png.endswith("t.png")
 
@@ -123,6 +170,7 @@ def test_a_clean_reference_of_the_wrong_shape_is_refused():
 
 def test_phases_are_measured_from_clean_successes_and_merged(tmp_path, monkeypatch):
     from corevla.bench.perturbation import measure_phases
+    from corevla.envs.langswitch.pairs import load_min_completion
 
     table = tmp_path / "perturb_phases.json"
     table.write_text('{"expert": {"phases": {"stack": {"carry": 7}}}}')
@@ -131,7 +179,9 @@ def test_phases_are_measured_from_clean_successes_and_merged(tmp_path, monkeypat
     pick = entry["phases"]["pick"]
     assert entry["success_rate"] == {"pick": 1.0} and entry["phases"]["stack"] == {"carry": 7}  # kept
     assert 0 < pick["pre_contact"] < 600 and 0 < pick["carry"] < 600
-    assert P.load_phases("expert")["pick"] == pick
+    loaded = P.load_phases("expert")["pick"]
+    assert {k: v for k, v in loaded.items() if k != "completion"} == pick
+    assert loaded["completion"] == load_min_completion("expert")["pick"]  # M_A, for the collisions
 
 
 def test_a_method_added_later_runs_only_its_own_episodes(tmp_path):

@@ -23,6 +23,10 @@ class Controller(Protocol):
 
     def act(self) -> np.ndarray: ...
 
+    def interrupt(self) -> None:
+        """Drop the plan in flight (a collision knocked the arm off it); the next ``act``
+        plans afresh from the current state."""
+
 
 class ExpertController:
     """The scripted expert; after a switch it re-plans for the new instruction (an oracle)."""
@@ -37,10 +41,15 @@ class ExpertController:
     def start(self, env: LangSwitchEnv, instruction: Instruction, seed: int) -> None:
         if self._env is not env:
             self._env, self._planner = env, Planner(env)
+        self.instruction = instruction
         self.expert = ScriptedExpert(env, instruction, self._planner)
 
     def switch(self, instruction: Instruction) -> None:
+        self.instruction = instruction
         self.expert = ScriptedExpert(self._env, instruction, self._planner)
+
+    def interrupt(self) -> None:
+        self.expert = ScriptedExpert(self._env, self.instruction, self._planner)
 
     def act(self) -> np.ndarray:
         return next(self.expert)
@@ -87,6 +96,9 @@ class PolicyController:
             self.prompts.append(self.instruction.text)
             self.tasks.append(self.instruction.skill)
         return out
+
+    def interrupt(self) -> None:
+        self.queue = []  # the next act() queries the policy at the current state
 
     def act(self) -> np.ndarray:
         if not self.queue:

@@ -1,19 +1,25 @@
 """Perturbed LangSwitch episodes: injection, validity, the clean reference, the phases.
 
-Paper, Appendix "Perturbation Injection and Timing" (LIBERO part), carried to LangSwitch
-by :mod:`corevla.envs.langswitch.perturb`. One seed of a cell runs, in one worker:
+Paper, Appendix "Perturbation Injection and Timing" (LIBERO part) and "Perturbation
+Execution" (real xArm6), carried to LangSwitch by :mod:`corevla.envs.langswitch.perturb`.
+One seed of a cell runs, in one worker:
 
 1. the clean rollout (no perturbation) of the policy as CoRe queries it (K samples, the
    first executed): the arm configuration and object poses at every policy step are the
    *clean reference* of Eq. 4's unchanged-instruction case;
 2. the perturbed episode of every method on the same seed. The bare episode decides
    validity: a seed whose perturbation never fires (the task finished first, the cube was
-   never lifted, no admissible displacement) or whose open gripper still holds the cube is
-   skipped for every method alike.
+   never lifted, no admissible displacement or twist) or whose open gripper still holds
+   the cube is skipped for every method alike.
+
+An Arm Collision drives the arm through its twist over ``COLLISION_STEPS`` control steps in
+place of the policy, then drops the chunk in flight, so that the next action is queried at
+the knocked state; those steps are not counted as policy steps.
 
 Phases (``measure_phases``) come from clean rollouts of successful episodes only: the
 pre-contact phase is the earliest step at which the target first moves, the carry phase
-the shortest time from lift-off (1 cm above spawn) to release.
+the shortest time from lift-off (1 cm above spawn) to release. The collision's phase is the
+policy's M_A (``corevla mincomp``).
 """
 
 from __future__ import annotations
@@ -107,8 +113,8 @@ def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "b
     if clean_reference is not None:
         controller.set_clean_reference(*clean_reference)
     rng = np.random.default_rng([int(spec.seed), INJECTION_STREAM])
-    fired, lift, hold = False, None, 0
-    step, policy_steps = -1, 0
+    fired, lift, hold, knock = False, None, 0, []
+    step, policy_steps, last_a = -1, 0, None
 
     def invalid(reason):
         rec.update(valid=False, invalid_reason=reason)
@@ -118,14 +124,24 @@ def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "b
         recovering = getattr(controller, "in_recovery", False)
         if not fired and not recovering:
             info = None
-            if spec.family == "displace":
+            if spec.family in ("displace", "rearrange"):
                 if policy_steps >= spec.tick or P.tcp_near_target(env, ins):
-                    info = P.displace(env, ins, rng)
+                    info = (P.displace if spec.family == "displace" else P.rearrange)(env, ins, rng)
                     if info is None:
                         invalid(f"no admissible displacement in {P.DISPLACE_ATTEMPTS} directions")
                         break
                     if "deferred" in info:
                         info = None
+            elif spec.family == "collision":
+                if policy_steps >= spec.tick:
+                    info = P.collide(env, rng)
+                    if info is None:
+                        invalid(f"no admissible twist in {P.COLLISION_ATTEMPTS} draws")
+                        break
+                    q0, dq = np.asarray(info["q_from"]), np.asarray(info["twist"])
+                    grip = float(last_a[6]) if last_a is not None else GRIPPER_OPEN
+                    knock = [np.concatenate([q0 + dq * (i + 1) / P.COLLISION_STEPS, [grip]])
+                             for i in range(P.COLLISION_STEPS)]
             else:
                 if lift is None and P.lifted(env, ins):
                     lift = policy_steps
@@ -139,18 +155,28 @@ def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "b
                 rec.update(perturb_step=policy_steps, perturb=info)
                 if hasattr(controller, "perturbed"):
                     controller.perturbed()
-        a = controller.act()
+        from_knock = bool(knock)
+        if from_knock:  # the arm is driven through the twist; the policy is not queried meanwhile
+            a = knock.pop(0)
+            if not knock:  # the chunk in flight was planned for the path the arm was knocked off
+                controller.interrupt()
+        else:
+            a = controller.act()
         if hold > 0:  # the fingers are held open whoever commands the arm
             a = np.array(a, dtype=np.float64)
             a[6] = GRIPPER_OPEN
             hold -= 1
         ok = env.step(a)
+        last_a = a
         if spec.family == "drop" and fired and rec["perturb"].get("held_after") is None and hold == 0:
             rec["perturb"]["held_after"] = P.holding(env, ins)
             if rec["perturb"]["held_after"]:
                 invalid("the open gripper still holds the target")
                 break
-        if not getattr(controller, "in_recovery", False):
+        if from_knock and not knock:
+            rec["perturb"]["tcp_after"] = [round(float(v), 4) for v in env.tcp_pose().p]
+        # the cap counts policy control steps: neither recovery motions nor the knock
+        if not from_knock and not getattr(controller, "in_recovery", False):
             policy_steps += 1
         rec["steps"] = step + 1
         if on_step is not None:
@@ -386,11 +412,12 @@ def recovery_summary(recs: list[dict], methods: list[str], tasks: list[str], tim
     """Per method over the paired episodes: success per family and overall, and for the
     recovery methods what the recoveries did (anchor before the perturbation, objects
     restored, triggers before the perturbation, planning time)."""
-    out = ["| method | " + " | ".join(P.FAMILIES[f] for f in P.FAMILIES) + " | all | episodes | recoveries / ep | "
+    fams = [f for f in P.FAMILIES if any(P.parse_task(t)[1] == f for t in tasks)]
+    out = ["| method | " + " | ".join(P.FAMILIES[f] for f in fams) + " | all | episodes | recoveries / ep | "
            "anchored before the perturbation | restored / ep | triggers before the perturbation | planning median s |",
-           "|---|" + "---|" * (len(P.FAMILIES) + 7)]
+           "|---|" + "---|" * (len(fams) + 7)]
     for m in methods:
-        eps, fam_ok = [], {f: [] for f in P.FAMILIES}
+        eps, fam_ok = [], {f: [] for f in fams}
         for t in tasks:
             fam = P.parse_task(t)[1]
             for tm in timings:
