@@ -121,7 +121,7 @@ def test_core_recovers_from_an_arm_collision_where_the_bare_policy_fails():
 
 
 def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
-    from corevla.bench.perturbation import plot_timing
+    from corevla.bench.perturbation import moved_by_perturbation, plot_restored, plot_timing
 
     def r(m, seed, ok, valid=True):
         return dict(method=m, task="pick+drop", timing="mid", seed=seed, success=ok, valid=valid, perturb_step=20,
@@ -136,6 +136,11 @@ def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
     assert "| core | 100.0 | 100.0 | 2 | 1.00 | 2 of 2 | 1.00 | 0 | 0.50 |" in md  # the families run only
     png = plot_timing(recs, ["bare", "core"], ["pick+drop"], ["mid"], tmp_path / "t.png")
     assert (tmp_path / "t.png").stat().st_size > 1000 and png.endswith("t.png")
+    plot_restored(recs, ["bare", "core"], ["pick+drop"], ["mid"], tmp_path / "r.png")
+    assert (tmp_path / "r.png").stat().st_size > 1000
+    assert moved_by_perturbation(dict(perturbation="rearrange", perturb=dict(n_moved=3))) == 3
+    assert moved_by_perturbation(dict(perturbation="displace", perturb={})) == 1
+    assert moved_by_perturbation(dict(perturbation="collision", perturb={})) is None
 
 
 @pytest.mark.parametrize("args, message", [

@@ -345,6 +345,8 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
     recs = list(have.values())
     (out / "table.md").write_text(table_markdown(recs, methods, tasks, timings))
     plot_timing(recs, methods, tasks, timings, out / "success_by_timing.png")
+    if any(m not in ("bare", BARE_AS_CORE) for m in methods):
+        plot_restored(recs, methods, tasks, timings, out / "restored.png")
     return recs
 
 
@@ -382,6 +384,46 @@ def plot_timing(recs: list[dict], methods: list[str], tasks: list[str], timings:
         ax.set_ylabel("success (%)")
         ax.grid(alpha=0.3)
     axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, metadata=_PNG_META)
+    plt.close(fig)
+    return str(path)
+
+
+def moved_by_perturbation(rec: dict) -> int | None:
+    """How many cubes the perturbation itself moved off their place (None: not a move)."""
+    p = rec.get("perturb") or {}
+    if rec.get("perturbation") == "rearrange":
+        return int(p.get("n_moved", 0))
+    return 1 if rec.get("perturbation") == "displace" else None
+
+
+def plot_restored(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str], path) -> str:
+    """Objects restored per episode, per family and recovery method, over the paired
+    seeds, beside how many cubes the perturbation moved (minimal restoration, Eq. 7)."""
+    from corevla.bench.plots import _PNG_META, _plt
+
+    plt = _plt()
+    fams = [f for f in P.FAMILIES if any(P.parse_task(t)[1] == f for t in tasks)]
+    rec_methods = [m for m in methods if m not in ("bare", BARE_AS_CORE)]
+    width = 0.8 / (len(rec_methods) + 1)
+    fig, ax = plt.subplots(figsize=(2.4 + 1.6 * len(fams), 3.8))
+    for j, m in enumerate([None, *rec_methods]):
+        ys = []
+        for fam in fams:
+            eps = [e for t in tasks if P.parse_task(t)[1] == fam for tm in timings
+                   for e in paired_records(recs, methods, t, tm)[m or methods[0]]]
+            if m is None:
+                moved = [moved_by_perturbation(e) for e in eps]
+                ys.append(np.mean(moved) if eps and None not in moved else np.nan)
+            else:
+                ys.append(np.mean([e.get("n_restored", 0) for e in eps]) if eps else np.nan)
+        ax.bar(np.arange(len(fams)) + (j - len(rec_methods) / 2) * width, ys, width,
+               label="moved by the perturbation" if m is None else f"{m}: restored", color="0.75" if m is None else None)
+    ax.set_xticks(np.arange(len(fams)), [P.FAMILIES[f] for f in fams])
+    ax.set_ylabel("cubes per episode")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110, metadata=_PNG_META)
     plt.close(fig)
