@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 
 # fields added after the first stores, with their defaults (see CoReConfig.digest)
-ADDED_LATER = {"anchor_delta_tcp": 0.08}
+ADDED_LATER = {"anchor_delta_tcp": 0.08, "anchor_space": "tcp", "anchor_delta_q": 0.05}
 
 
 @dataclass(frozen=True)
@@ -30,6 +30,10 @@ class CoReConfig:
     # Phase-aware recovery anchoring (Eq. 3-5)
     anchor_delta: float = 0.09  # delta (LS), normalised actions
     anchor_delta_tcp: float = 0.08  # delta (LB), metres of TCP deviation: unchanged instruction
+    # where Eq. 4's unchanged-instruction d_t is taken: "tcp" (the paper's LIBERO form, for a
+    # redundant arm) or "joint" (Eq. 4 as written, || q_clean - q_trace ||_2 over the arm joints)
+    anchor_space: str = "tcp"
+    anchor_delta_q: float = 0.05  # delta in joint space, rad (our choice: epsilon's scale)
     # Counterfactual continuation (Eq. 6)
     d_prox: float = 0.02  # d_prox (LS), metres to object surface
     rollout_cap_ticks: int = 15  # rollout cap

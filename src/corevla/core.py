@@ -104,6 +104,8 @@ class CoReController:
         if variant not in VARIANTS:
             raise ValueError(f"unknown CoRe variant {variant!r}; valid: {', '.join(VARIANTS)}")
         self.policy, self.config, self.variant = policy, config or CoReConfig(), variant
+        if self.config.anchor_space not in ("tcp", "joint"):
+            raise ValueError(f"anchor_space must be 'tcp' or 'joint', got {self.config.anchor_space!r}")
         # detection oracle (ablation, not the paper's method): the first query under the
         # switched instruction triggers; the detector still scores every query and may fire later
         self.oracle = oracle
@@ -258,9 +260,11 @@ class CoReController:
         self._rng_at_entry = self.gen.get_state()
         half = emb.half_extents()
         if self.switched_from is None:  # physical perturbation: Eq. 4, second case, task space
+            joint = cfg.anchor_space == "joint"
             anchor = find_anchor(self.trace, self.policy, self.prompt, self.prompt, self.sigma, half,
-                                 cfg.anchor_delta_tcp, noise_seed=POLICY_SEED_OFFSET + self.seed,
-                                 clean_path=self._clean_path, tcp_of=emb.tcp_of,
+                                 cfg.anchor_delta_q if joint else cfg.anchor_delta_tcp,
+                                 noise_seed=POLICY_SEED_OFFSET + self.seed, clean_path=self._clean_path,
+                                 tcp_of=None if joint else emb.tcp_of,
                                  clean_displaced=self._clean_displaced if self.clean_objects else None)
         else:
             anchor = find_anchor(self.trace, self.policy, self.switched_from, self.prompt, self.sigma, half,

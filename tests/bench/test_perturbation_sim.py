@@ -171,6 +171,10 @@ def test_a_clean_reference_of_the_wrong_shape_is_refused():
         ctl.set_clean_reference(np.zeros((10, 7)), {"red": np.zeros((9, 7))})
     with pytest.raises(ValueError, match="finite"):
         ctl.set_clean_reference(np.full((10, 7), np.nan))
+    from corevla.config import CoReConfig
+
+    with pytest.raises(ValueError, match="anchor_space must be 'tcp' or 'joint'"):
+        CoReController(load_policy(policy), load_bank(bank), config=dataclasses.replace(CoReConfig(), anchor_space="x"))
 
 
 def test_phases_are_measured_from_clean_successes_and_merged(tmp_path, monkeypatch):

@@ -7,7 +7,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from corevla.bench.tables import CONFORMAL_SUFFIX, ORACLE_SUFFIX, split_method
+from corevla.bench.tables import CONFORMAL_SUFFIX, JOINT_SUFFIX, ORACLE_SUFFIX, split_method
 from corevla.envs.langswitch.env import LangSwitchEnv
 from corevla.envs.langswitch.expert import ScriptedExpert
 from corevla.envs.langswitch.instructions import Instruction
@@ -125,23 +125,27 @@ class MethodSpec(NamedTuple):
     variant: str  # "bare" or a CoRe variant (corevla.core.VARIANTS)
     threshold: str  # the detector's threshold kind: "quantile" or "conformal"
     oracle: bool  # a trigger at the switch (detection oracle), besides the detector's own
+    anchor_space: str = "tcp"  # Eq. 4's unchanged-instruction d_t: "tcp" or "joint" (+joint)
 
 
 def parse_method(method: str) -> MethodSpec:
     """``bare``, a CoRe variant (core, core-no-subset, anchor-rollback, episode-reset), or a
     variant with suffixes, each at most once, in any order: ``+conformal`` (its detector
-    uses the conformal band instead of the fixed 0.95 quantile) and ``+oracle`` (a detection
+    uses the conformal band instead of the fixed 0.95 quantile), ``+oracle`` (a detection
     oracle: the first query under the new instruction triggers a recovery; not the paper's
-    method, an ablation that shows what the stages after detection achieve)."""
+    method, an ablation that shows what the stages after detection achieve) and ``+joint``
+    (with the instruction unchanged, Eq. 4's d_t in joint space instead of TCP space)."""
     from corevla.core import VARIANTS
 
     variant, flags = split_method(method)
-    spec = MethodSpec(variant, "conformal" if CONFORMAL_SUFFIX in flags else "quantile", ORACLE_SUFFIX in flags)
+    spec = MethodSpec(variant, "conformal" if CONFORMAL_SUFFIX in flags else "quantile", ORACLE_SUFFIX in flags,
+                      "joint" if JOINT_SUFFIX in flags else "tcp")
     if variant == "bare" and not flags:
         return spec
     if variant not in VARIANTS:
         raise ValueError(f"unknown method {method!r}; valid: bare, {', '.join(VARIANTS)}, each variant "
-                         f"optionally with {CONFORMAL_SUFFIX} and/or {ORACLE_SUFFIX} (e.g. core{CONFORMAL_SUFFIX})")
+                         f"optionally with {CONFORMAL_SUFFIX}, {ORACLE_SUFFIX} and/or {JOINT_SUFFIX} "
+                         f"(e.g. core{CONFORMAL_SUFFIX})")
     return spec
 
 
@@ -157,7 +161,7 @@ def make_controller(policy, method: str = "bare", bank: str | None = None) -> Co
         return ExpertController()
     from corevla.policy.registry import load_policy
 
-    variant, threshold, oracle = parse_method(method)
+    variant, threshold, oracle, anchor_space = parse_method(method)
     if variant != "bare" and bank is None:
         name = policy if isinstance(policy, str) else policy.metadata.name
         raise ValueError(f"method {method!r} needs a detection bank: make one with `corevla calibrate --policy {name}`")
@@ -167,4 +171,9 @@ def make_controller(policy, method: str = "bare", bank: str | None = None) -> Co
     from corevla.core import CoReController
     from corevla.detect import load_bank
 
-    return CoReController(pol, load_bank(bank), variant=variant, threshold=threshold, oracle=oracle)
+    import dataclasses
+
+    from corevla.config import CoReConfig
+
+    config = dataclasses.replace(CoReConfig(), anchor_space=anchor_space)
+    return CoReController(pol, load_bank(bank), config=config, variant=variant, threshold=threshold, oracle=oracle)

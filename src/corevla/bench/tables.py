@@ -92,7 +92,10 @@ DASH = "–"
 
 CONFORMAL_SUFFIX = "+conformal"  # a recovery method detecting with SAFE's functional band
 ORACLE_SUFFIX = "+oracle"  # detection ablation: the first query after the switch triggers
-SUFFIX_NOTES = {CONFORMAL_SUFFIX: "conformal", ORACLE_SUFFIX: "oracle trigger"}  # label order
+# Eq. 4's unchanged-instruction d_t in joint space (CoReConfig.anchor_space = "joint")
+JOINT_SUFFIX = "+joint"
+SUFFIX_NOTES = {CONFORMAL_SUFFIX: "conformal", ORACLE_SUFFIX: "oracle trigger",
+                JOINT_SUFFIX: "joint-space anchor"}  # label order
 
 
 def split_method(method: str) -> tuple[str, frozenset[str]]:
