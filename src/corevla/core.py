@@ -259,7 +259,7 @@ class CoReController:
         cfg, emb = self.config, self.emb
         self._rng_at_entry = self.gen.get_state()
         half = emb.half_extents()
-        if self.switched_from is None:  # physical perturbation: Eq. 4, second case, task space
+        if self.switched_from is None:  # physical perturbation: Eq. 4, second case (TCP or joint space)
             joint = cfg.anchor_space == "joint"
             anchor = find_anchor(self.trace, self.policy, self.prompt, self.prompt, self.sigma, half,
                                  cfg.anchor_delta_q if joint else cfg.anchor_delta_tcp,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import NamedTuple, Protocol
 
@@ -168,12 +169,9 @@ def make_controller(policy, method: str = "bare", bank: str | None = None) -> Co
     pol = load_policy(policy) if isinstance(policy, str) else policy
     if variant == "bare":
         return PolicyController(pol)
+    from corevla.config import CoReConfig
     from corevla.core import CoReController
     from corevla.detect import load_bank
-
-    import dataclasses
-
-    from corevla.config import CoReConfig
 
     config = dataclasses.replace(CoReConfig(), anchor_space=anchor_space)
     return CoReController(pol, load_bank(bank), config=config, variant=variant, threshold=threshold, oracle=oracle)

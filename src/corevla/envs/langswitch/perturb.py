@@ -66,6 +66,7 @@ DISPLACE_CLEAR = 2 * L.CUBE_HALF * math.sqrt(2) + 0.01  # m between cube centres
 DISPLACE_X = (-0.20, 0.12)  # m: where a displaced cube may land (the arm reaches all of it)
 DISPLACE_Y = (-0.20, 0.20)
 GUARD_DIST = 0.06  # m: TCP to target surface that fires a pre-contact injection at once
+LOW_GRIPPER_Z = 0.10  # m: a rearranged cube may not land under a TCP lower than this
 LIFT_HEIGHT = 0.01  # m above spawn height that starts the carry phase
 MOVE_TOL = 0.003  # m: the target "first moves" once displaced by more than this
 DROP_HOLD = 10  # control steps the fingers are held open
@@ -194,7 +195,7 @@ def _relocate(env, color: str, rng: np.random.Generator, avoid_tcp: bool = False
             continue
         if any(np.linalg.norm(xy - m) < L.MARKER_RADIUS + 2 * L.CUBE_HALF for m in view.markers.values()):
             continue
-        if avoid_tcp and tcp[2] < COLLISION_MIN_Z and np.linalg.norm(xy - tcp[:2]) < DISPLACE_CLEAR:
+        if avoid_tcp and tcp[2] < LOW_GRIPPER_Z and np.linalg.norm(xy - tcp[:2]) < DISPLACE_CLEAR:
             continue
         env.set_object_pose(color, np.array([xy[0], xy[1], L.CUBE_HALF]), state.objects[color].quaternion)
         return dict(object=color, from_xy=[round(float(v), 4) for v in p[:2]],
