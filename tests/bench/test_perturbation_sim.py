@@ -47,11 +47,8 @@ def test_a_perturbation_that_never_fires_makes_the_episode_invalid(env):
     assert rec["valid"] and rec["perturb_step"] == 8 and rec["perturb"]["object"] == ins.color
 
 
-def test_core_restores_a_displaced_cube_where_the_bare_policy_fails():
-    """pick+displace, mid timing, seed 0: the stand-in goes on to where the cube was and
-    fails; CoRe's detector fires, Eq. 4's second case anchors before the displacement
-    (the clean rollout's objects disagree from then on), the cube is put back and the
-    same frozen policy completes the task."""
+def _bare_and_core(task: str, timing: str, seed: int) -> tuple[dict, dict]:
+    """The bare and the CoRe record of one seed, with the stand-in and its bank."""
     from corevla.bench.demo import demo_policy
     from corevla.bench.perturbation import run_seed
     from corevla.bench.runner import EpisodeWorker
@@ -59,11 +56,19 @@ def test_core_restores_a_displaced_cube_where_the_bare_policy_fails():
     policy, key, bank, _ = demo_policy()
     worker = EpisodeWorker()
     try:
-        out = run_seed(worker, dict(policy=policy, methods=["bare", "core"], task="pick+displace", timing="mid",
-                                    seed=0, phases=P.load_phases(key), bank=str(bank)))["records"]
+        out = run_seed(worker, dict(policy=policy, methods=["bare", "core"], task=task, timing=timing,
+                                    seed=seed, phases=P.load_phases(key), bank=str(bank)))["records"]
     finally:
         worker.close()
-    bare, core = out
+    return out[0], out[1]
+
+
+def test_core_restores_a_displaced_cube_where_the_bare_policy_fails():
+    """pick+displace, mid timing, seed 0: the stand-in goes on to where the cube was and
+    fails; CoRe's detector fires, Eq. 4's second case anchors before the displacement
+    (the clean rollout's objects disagree from then on), the cube is put back and the
+    same frozen policy completes the task."""
+    bare, core = _bare_and_core("pick+displace", "mid", 0)
     assert bare["valid"] and core["valid"] and bare["perturb_step"] == core["perturb_step"] == 26
     assert not bare["success"], "the bare policy should fail after the displacement"
     assert core["success"], f"CoRe should recover: {core.get('recoveries')}"
@@ -100,18 +105,7 @@ def test_core_recovers_from_an_arm_collision_where_the_bare_policy_fails():
     its path and the stand-in never finishes; CoRe's detector fires, the anchor falls
     before the grasp, the cube is put back where the anchor had it, and the same frozen
     policy picks it."""
-    from corevla.bench.demo import demo_policy
-    from corevla.bench.perturbation import run_seed
-    from corevla.bench.runner import EpisodeWorker
-
-    policy, key, bank, _ = demo_policy()
-    worker = EpisodeWorker()
-    try:
-        out = run_seed(worker, dict(policy=policy, methods=["bare", "core"], task="pick+collision", timing="mid",
-                                    seed=0, phases=P.load_phases(key), bank=str(bank)))["records"]
-    finally:
-        worker.close()
-    bare, core = out
+    bare, core = _bare_and_core("pick+collision", "mid", 0)
     assert bare["valid"] and core["valid"] and bare["perturb"]["twist"] == core["perturb"]["twist"]
     assert not bare["success"] and core["success"], core.get("recoveries")
     rec = core["recoveries"][0]
