@@ -38,13 +38,23 @@ def test_ticks_are_fractions_of_the_calibrated_phase():
         P.load_phases("nobody")
 
 
-@pytest.mark.sim
-def test_displace_moves_only_the_target_by_twelve_centimetres(env):
+def _inject(env, inject, gen_seed: int):
+    """Apply ``inject(env, ins, rng)`` at the start of pick episode 5: the instruction,
+    the scene before and after, and what was done. A second draw from a fresh reset with
+    the same generator seed must do exactly the same."""
     ins = draw_instructions(5, "pick")[0]
     env.reset(5, ins)
     before = env.scene_state()
-    info = P.displace(env, ins, np.random.default_rng(0))
+    info = inject(env, ins, np.random.default_rng(gen_seed))
     after = env.scene_state()
+    env.reset(5, ins)
+    assert inject(env, ins, np.random.default_rng(gen_seed)) == info  # the same generator, the same draw
+    return ins, before, info, after
+
+
+@pytest.mark.sim
+def test_displace_moves_only_the_target_by_twelve_centimetres(env):
+    ins, before, info, after = _inject(env, P.displace, 0)
     moved = after.objects[ins.color].position - before.objects[ins.color].position
     assert info["object"] == ins.color and np.isclose(np.linalg.norm(moved[:2]), P.DISPLACE_DIST, atol=1e-4)
     assert abs(after.objects[ins.color].position[2] - L.CUBE_HALF) < 1e-4
@@ -54,9 +64,6 @@ def test_displace_moves_only_the_target_by_twelve_centimetres(env):
         assert all(np.linalg.norm(after.objects[c].position[:2] - after.objects[ins.color].position[:2])
                    >= P.DISPLACE_CLEAR for c in before.objects if c != ins.color)
     assert np.allclose(after.qpos, before.qpos)  # the arm is not touched
-    # the same generator draws the same displacement
-    env.reset(5, ins)
-    assert P.displace(env, ins, np.random.default_rng(0)) == info
 
 
 def test_the_phases_carry_the_policys_minimum_completion_time():
@@ -105,11 +112,7 @@ def test_no_admissible_twist_is_reported_not_forced():
 
 @pytest.mark.sim
 def test_rearrange_moves_every_cube_by_twelve_centimetres(env):
-    ins = draw_instructions(5, "pick")[0]
-    env.reset(5, ins)
-    before = env.scene_state()
-    info = P.rearrange(env, ins, np.random.default_rng(1))
-    after = env.scene_state()
+    ins, before, info, after = _inject(env, P.rearrange, 1)
     assert info["object"] == ins.color and info["n_moved"] == len(before.objects) == 4
     assert [m["object"] for m in info["moved"]][0] == ins.color  # the target first
     for c, o in before.objects.items():
@@ -118,5 +121,3 @@ def test_rearrange_moves_every_cube_by_twelve_centimetres(env):
     xy = [o.position[:2] for o in after.objects.values()]
     assert all(np.linalg.norm(a - b) >= P.DISPLACE_CLEAR - 1e-6 for i, a in enumerate(xy) for b in xy[i + 1:])
     assert np.allclose(after.qpos, before.qpos)
-    env.reset(5, ins)
-    assert P.rearrange(env, ins, np.random.default_rng(1)) == info

@@ -17,6 +17,14 @@ from corevla.envs.langswitch.primitives import Primitives
 from corevla.geometry import pose_matrix
 from corevla.types import ObjectPose
 
+def langswitch_arm_model():
+    """A new pinocchio model of the xArm6 + Robotiq (URDF, meshes) with its base where
+    LangSwitch mounts it. Each user keeps its own: the model's FK buffers are not shared."""
+    from corevla.synth.arm import ArmModel
+
+    return ArmModel(base_pose=pose_matrix(np.array([L.ROBOT_BASE_X, 0.0, 0.0]), np.array([1.0, 0, 0, 0])))
+
+
 class LangSwitchEmbodiment:
     def __init__(self, env: LangSwitchEnv, prims: Primitives | None = None):
         self.env = env
@@ -40,9 +48,7 @@ class LangSwitchEmbodiment:
     @property
     def arm_model(self):
         if self._arm is None:
-            from corevla.synth.arm import ArmModel
-
-            self._arm = ArmModel(base_pose=pose_matrix(np.array([L.ROBOT_BASE_X, 0.0, 0.0]), np.array([1.0, 0, 0, 0])))
+            self._arm = langswitch_arm_model()
         return self._arm
 
     def tcp_of(self, q: np.ndarray) -> np.ndarray:

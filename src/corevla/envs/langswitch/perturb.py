@@ -276,13 +276,13 @@ _ARM = None
 
 
 def arm_fk():
-    """The xArm6's pinocchio model placed at LangSwitch's base (built once per process)."""
+    """The xArm6's FK model at LangSwitch's base, for the collision's acceptance test
+    (built once per process)."""
     global _ARM
     if _ARM is None:
-        from corevla.geometry import pose_matrix
-        from corevla.synth.arm import ArmModel
+        from corevla.envs.langswitch.embodiment import langswitch_arm_model
 
-        _ARM = ArmModel(base_pose=pose_matrix(np.array([L.ROBOT_BASE_X, 0.0, 0.0]), np.array([1.0, 0, 0, 0])))
+        _ARM = langswitch_arm_model()
     return _ARM
 
 
