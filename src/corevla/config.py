@@ -11,8 +11,11 @@ import json
 from dataclasses import asdict, dataclass
 
 
-# fields added after the first stores, with their defaults (see CoReConfig.digest)
-ADDED_LATER = {"anchor_delta_tcp": 0.08, "anchor_space": "tcp", "anchor_delta_q": 0.05}
+# fields added after the first stores, with the value that leaves the digest unchanged (see
+# CoReConfig.digest). anchor_space acts only in unchanged-instruction recoveries, which no
+# digest-carrying artefact (switch manifests, detection banks) ever ran: its neutral value is
+# today's default, "joint" (it was "tcp" when added in session 48, before the default moved).
+ADDED_LATER = {"anchor_delta_tcp": 0.08, "anchor_space": "joint", "anchor_delta_q": 0.05}
 
 
 @dataclass(frozen=True)
@@ -30,9 +33,10 @@ class CoReConfig:
     # Phase-aware recovery anchoring (Eq. 3-5)
     anchor_delta: float = 0.09  # delta (LS), normalised actions
     anchor_delta_tcp: float = 0.08  # delta (LB), metres of TCP deviation: unchanged instruction
-    # where Eq. 4's unchanged-instruction d_t is taken: "tcp" (the paper's LIBERO form, for a
-    # redundant arm) or "joint" (Eq. 4 as written, || q_clean - q_trace ||_2 over the arm joints)
-    anchor_space: str = "tcp"
+    # where Eq. 4's unchanged-instruction d_t is taken: "joint" (Eq. 4 as written,
+    # || q_clean - q_trace ||_2 over the arm joints: the xArm6 is not redundant) or "tcp" (the
+    # paper's LIBERO form, FK'd TCP distance, for a redundant arm's nullspace drift)
+    anchor_space: str = "joint"
     anchor_delta_q: float = 0.05  # delta in joint space, rad (our choice: epsilon's scale)
     # Counterfactual continuation (Eq. 6)
     d_prox: float = 0.02  # d_prox (LS), metres to object surface

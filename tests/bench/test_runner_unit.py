@@ -79,19 +79,22 @@ def test_methods_are_checked_before_the_manifest_and_conformal_is_a_suffix(tmp_p
     from corevla.bench.manifest import ManifestError
     from corevla.bench.tables import method_label
 
-    assert parse_method("bare") == ("bare", "quantile", False, "tcp")
-    assert parse_method("core") == ("core", "quantile", False, "tcp")
-    assert parse_method("core-no-subset+conformal") == ("core-no-subset", "conformal", False, "tcp")
-    assert parse_method("core+oracle") == ("core", "quantile", True, "tcp")
-    assert parse_method("core+oracle+conformal") == parse_method("core+conformal+oracle") == ("core", "conformal", True, "tcp")
-    assert parse_method("core+joint") == ("core", "quantile", False, "joint")
+    assert parse_method("bare") == ("bare", "quantile", False, "joint")
+    assert parse_method("core") == ("core", "quantile", False, "joint")
+    assert parse_method("core-no-subset+conformal") == ("core-no-subset", "conformal", False, "joint")
+    assert parse_method("core+oracle") == ("core", "quantile", True, "joint")
+    assert parse_method("core+oracle+conformal") == parse_method("core+conformal+oracle") == ("core", "conformal", True, "joint")
+    assert parse_method("core+tcp") == parse_method("core+tcp") == ("core", "quantile", False, "tcp")
+    assert parse_method("core+oracle+tcp") == ("core", "quantile", True, "tcp")
+    with pytest.raises(ValueError, match=r"default since session 49: drop '\+joint'"):
+        parse_method("core+joint")  # retired: the joint-space anchor is the default now
     for bad in ("bare+conformal", "bare+oracle", "cor", "core+band", "+conformal", "core+oracle+oracle"):
         with pytest.raises(ValueError, match="unknown method"):
             parse_method(bad)
     assert method_label("core+conformal") == "CoRe (conformal)"
     assert method_label("core+oracle") == "CoRe (oracle trigger)"
     assert method_label("core+conformal+oracle") == "CoRe (conformal, oracle trigger)"
-    assert method_label("core+joint") == "CoRe (joint-space anchor)"
+    assert method_label("core+tcp") == "CoRe (TCP-space anchor)"
     with pytest.raises(ManifestError, match="unknown method 'coer'"):
         evaluate("expert", [EvalCell("pick", None)], 1, 0, tmp_path / "a", method="bare,coer", workers=1)
     with pytest.raises(ManifestError, match="expert runs bare only"):
@@ -109,6 +112,7 @@ def test_a_conformal_method_builds_a_controller_whose_detector_uses_the_band():
     assert (c.detector.kind, c.variant) == ("conformal", "anchor-rollback")
     assert c.detector.threshold("pick", 0) != c.detector.threshold("pick", 10)  # tau_k(t) varies with t
     assert q.detector.threshold("pick", 0) == q.detector.threshold("pick", 10)
-    j = make_controller(str(STAND_IN), "core+joint", str(STAND_IN / "bank.npz"))
-    assert (q.config.anchor_space, j.config.anchor_space) == ("tcp", "joint")
+    t = make_controller(str(STAND_IN), "core+tcp", str(STAND_IN / "bank.npz"))
+    assert (q.config.anchor_space, t.config.anchor_space) == ("joint", "tcp")
     assert q.config.digest() == "240afddd9b0d"  # the default config's digest did not move
+    assert t.config.digest() != q.config.digest()

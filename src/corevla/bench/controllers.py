@@ -8,7 +8,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from corevla.bench.tables import CONFORMAL_SUFFIX, JOINT_SUFFIX, ORACLE_SUFFIX, split_method
+from corevla.bench.tables import CONFORMAL_SUFFIX, ORACLE_SUFFIX, RETIRED_SUFFIXES, TCP_SUFFIX, split_method
 from corevla.envs.langswitch.env import LangSwitchEnv
 from corevla.envs.langswitch.expert import ScriptedExpert
 from corevla.envs.langswitch.instructions import Instruction
@@ -126,7 +126,7 @@ class MethodSpec(NamedTuple):
     variant: str  # "bare" or a CoRe variant (corevla.core.VARIANTS)
     threshold: str  # the detector's threshold kind: "quantile" or "conformal"
     oracle: bool  # a trigger at the switch (detection oracle), besides the detector's own
-    anchor_space: str = "tcp"  # Eq. 4's unchanged-instruction d_t: "tcp" or "joint" (+joint)
+    anchor_space: str = "joint"  # Eq. 4's unchanged-instruction d_t: "joint" or "tcp" (+tcp)
 
 
 def parse_method(method: str) -> MethodSpec:
@@ -134,18 +134,22 @@ def parse_method(method: str) -> MethodSpec:
     variant with suffixes, each at most once, in any order: ``+conformal`` (its detector
     uses the conformal band instead of the fixed 0.95 quantile), ``+oracle`` (a detection
     oracle: the first query under the new instruction triggers a recovery; not the paper's
-    method, an ablation that shows what the stages after detection achieve) and ``+joint``
-    (with the instruction unchanged, Eq. 4's d_t in joint space instead of TCP space)."""
+    method, an ablation that shows what the stages after detection achieve) and ``+tcp``
+    (with the instruction unchanged, Eq. 4's d_t in TCP space, the paper's LIBERO form,
+    instead of joint space)."""
     from corevla.core import VARIANTS
 
+    for old, advice in RETIRED_SUFFIXES.items():
+        if old in method:
+            raise ValueError(f"method {method!r}: {advice}")
     variant, flags = split_method(method)
     spec = MethodSpec(variant, "conformal" if CONFORMAL_SUFFIX in flags else "quantile", ORACLE_SUFFIX in flags,
-                      "joint" if JOINT_SUFFIX in flags else "tcp")
+                      "tcp" if TCP_SUFFIX in flags else "joint")
     if variant == "bare" and not flags:
         return spec
     if variant not in VARIANTS:
         raise ValueError(f"unknown method {method!r}; valid: bare, {', '.join(VARIANTS)}, each variant "
-                         f"optionally with {CONFORMAL_SUFFIX}, {ORACLE_SUFFIX} and/or {JOINT_SUFFIX} "
+                         f"optionally with {CONFORMAL_SUFFIX}, {ORACLE_SUFFIX} and/or {TCP_SUFFIX} "
                          f"(e.g. core{CONFORMAL_SUFFIX})")
     return spec
 
@@ -154,7 +158,7 @@ def make_controller(policy, method: str = "bare", bank: str | None = None) -> Co
     """``expert``, any name/path the policy registry loads (e.g. ``minivla``, or a policy
     server's ``ws://HOST:PORT``), or a Policy object (e.g. a ``RemotePolicy``), run bare or
     wrapped by CoRe (``method`` = core, core-no-subset, anchor-rollback, episode-reset,
-    each optionally ``+conformal`` and/or ``+oracle``, see :func:`parse_method`; these need the detection
+    each optionally ``+conformal``, ``+oracle`` and/or ``+tcp``, see :func:`parse_method`; these need the detection
     ``bank`` made by ``corevla calibrate``)."""
     if policy == "expert":
         if method != "bare":

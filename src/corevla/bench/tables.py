@@ -92,10 +92,14 @@ DASH = "–"
 
 CONFORMAL_SUFFIX = "+conformal"  # a recovery method detecting with SAFE's functional band
 ORACLE_SUFFIX = "+oracle"  # detection ablation: the first query after the switch triggers
-# Eq. 4's unchanged-instruction d_t in joint space (CoReConfig.anchor_space = "joint")
-JOINT_SUFFIX = "+joint"
+# Eq. 4's unchanged-instruction d_t in TCP space (CoReConfig.anchor_space = "tcp"), the
+# paper's LIBERO form; the default is joint space
+TCP_SUFFIX = "+tcp"
 SUFFIX_NOTES = {CONFORMAL_SUFFIX: "conformal", ORACLE_SUFFIX: "oracle trigger",
-                JOINT_SUFFIX: "joint-space anchor"}  # label order
+                TCP_SUFFIX: "TCP-space anchor"}  # label order
+# suffixes that once existed, and what to write instead
+RETIRED_SUFFIXES = {"+joint": "the joint-space anchor is the default since session 49: drop '+joint' "
+                              "(e.g. core); '+tcp' gives the TCP-space form that plain 'core' ran before"}
 
 
 def split_method(method: str) -> tuple[str, frozenset[str]]:
