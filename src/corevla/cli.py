@@ -139,11 +139,38 @@ def cmd_perturb(a: argparse.Namespace) -> int:
         raise SystemExit(f"corevla perturb {a.what}: {e}") from None
 
 
+def _perturb_report(a: argparse.Namespace) -> int:
+    """``corevla perturb report --out DIR``: the tables, figures and page of a run folder,
+    from its stored records (methods, tasks and timings: the store's, unless given)."""
+    from corevla.bench import perturbation
+    from corevla.bench.store import ResultStore
+
+    if a.out is None:
+        raise ValueError("--out is required: the folder of a `corevla perturb run`")
+    path = Path(a.out) / "results.jsonl"
+    if not path.is_file():
+        raise ValueError(f"no {path}: --out must be the folder of a `corevla perturb run`")
+    recs = ResultStore(path).records()
+    if not recs:
+        raise ValueError(f"{path} holds no records yet")
+    methods, tasks, timings = perturbation.store_contents(recs)
+    methods = _csv(a.method) if a.method else methods
+    tasks, timings = _csv(a.tasks) if a.tasks else tasks, _csv(a.timings) if a.timings else timings
+    if "bare" not in methods[:1]:
+        raise ValueError(f"methods must start with bare, whose episode decides validity (got {methods})")
+    page = perturbation.write_outputs(Path(a.out), recs, methods, tasks, timings)
+    print((Path(a.out) / "table.md").read_text())
+    print(f"page: {page}")
+    return 0
+
+
 def _cmd_perturb(a: argparse.Namespace) -> int:
     from corevla.bench import perturbation
     from corevla.bench.demo import PERTURB_DEMO
     from corevla.bench.runner import worker_setup
 
+    if a.what == "report":
+        return _perturb_report(a)
     demo = a.what == "demo"  # defaults per subcommand
     if a.seed_start is None:
         a.seed_start = 2000 if a.what == "phases" else PERTURB_DEMO[2] if demo else 0
@@ -166,11 +193,11 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
 
     if a.out is None:
         raise ValueError("--out is required")
-    methods = _csv(a.method)
+    methods = _csv(a.method or "bare,core")
     recovery = [m for m in methods if m not in ("bare", perturbation.BARE_AS_CORE)]
     bank = a.bank or (default_bank(a.policy) if recovery else None)
     if bank is None and recovery:
-        raise ValueError(f"{a.method} needs a detection bank: pass --bank or make one with `corevla calibrate`")
+        raise ValueError(f"{a.method or 'bare,core'} needs a detection bank: pass --bank or make one with `corevla calibrate`")
     perturbation.run_perturbation(a.policy, methods, _csv(a.tasks), _csv(a.timings), a.episodes, Path(a.out),
                                   workers=a.workers, bank=bank, seed_start=a.seed_start,
                                   seed_stop=a.seed_start + a.seed_scan, policy_server=a.policy_server)
@@ -311,12 +338,14 @@ def main(argv: list[str] | None = None) -> int:
     from corevla.bench.demo import DEMO_PAIR, DEMO_SEED, DEMO_TIMING
 
     pt = sub.add_parser("perturb", help="physical perturbations on LangSwitch: measure phases, run bare vs CoRe, demo")
-    pt.add_argument("what", choices=["phases", "run", "demo"],
-                    help="demo: one episode (the first of --tasks and --timings, seed --seed-start), video and HTML")
+    pt.add_argument("what", choices=["phases", "run", "demo", "report"],
+                    help="demo: one episode (the first of --tasks and --timings, seed --seed-start), video and HTML; "
+                         "report: the tables, figures and index.html of the run folder --out, from its records")
     pt.add_argument("--policy", default="minivla")
-    pt.add_argument("--method", default="bare,core",
+    pt.add_argument("--method", default=None,
                     help="comma list starting with bare (it decides validity): bare, bare-k8 (the policy queried as "
-                         "CoRe queries it, K=8, sample 0 executed), a CoRe variant (core, core+oracle, ...)")
+                         "CoRe queries it, K=8, sample 0 executed), a CoRe variant (core, core+oracle, core+tcp, ...); "
+                         "default: run bare,core, report the store's methods")
     pt.add_argument("--tasks", default=None,
                     help="comma list of SKILL+FAMILY, families displace, drop and rearrange (pick, place, stack) and "
                          "collision (all five skills); default: run pick+displace,place+displace,pick+drop,place+drop, "

@@ -3,11 +3,13 @@ clean reference, the validity rules, and CoRe's unchanged-instruction recovery w
 stand-in policy."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
 from corevla.bench.perturbation import clean_rollout, run_perturbed_episode, table_markdown
+from corevla.config import CoReConfig
 from corevla.envs.langswitch import perturb as P
 from corevla.envs.langswitch.pairs import draw_instructions
 
@@ -47,8 +49,8 @@ def test_a_perturbation_that_never_fires_makes_the_episode_invalid(env):
     assert rec["valid"] and rec["perturb_step"] == 8 and rec["perturb"]["object"] == ins.color
 
 
-def _bare_and_core(task: str, timing: str, seed: int) -> tuple[dict, dict]:
-    """The bare and the CoRe record of one seed, with the stand-in and its bank."""
+def _records(task: str, timing: str, seed: int, methods: list[str]) -> list[dict]:
+    """The records of one seed for ``methods``, with the stand-in and its bank."""
     from corevla.bench.demo import demo_policy
     from corevla.bench.perturbation import run_seed
     from corevla.bench.runner import EpisodeWorker
@@ -56,11 +58,16 @@ def _bare_and_core(task: str, timing: str, seed: int) -> tuple[dict, dict]:
     policy, key, bank, _ = demo_policy()
     worker = EpisodeWorker()
     try:
-        out = run_seed(worker, dict(policy=policy, methods=["bare", "core"], task=task, timing=timing,
-                                    seed=seed, phases=P.load_phases(key), bank=str(bank)))["records"]
+        return run_seed(worker, dict(policy=policy, methods=methods, task=task, timing=timing,
+                                     seed=seed, phases=P.load_phases(key), bank=str(bank)))["records"]
     finally:
         worker.close()
-    return out[0], out[1]
+
+
+def _bare_and_core(task: str, timing: str, seed: int) -> tuple[dict, dict]:
+    """The bare and the CoRe record of one seed."""
+    bare, core = _records(task, timing, seed, ["bare", "core"])
+    return bare, core
 
 
 def test_core_restores_a_displaced_cube_where_the_bare_policy_fails():
@@ -114,8 +121,24 @@ def test_core_recovers_from_an_arm_collision_where_the_bare_policy_fails():
     assert target in rec["result"]["restored"] and core["false_triggers"] == 0
 
 
+def test_the_joint_space_anchor_sees_a_knock_under_the_tcp_delta():
+    """push+collision, shallow timing, seed 0: the knock moves the TCP 3.5 cm, less than the
+    TCP form's delta (8 cm). Eq. 4 in joint space (the default) anchors before the knock and
+    the policy finishes; in TCP space (``+tcp``) the anchor falls after it, so each
+    recovery hands the policy back the knocked state, and the same recovery repeats."""
+    joint, tcp = _records("push+collision", "shallow", 0, ["core", "core+tcp"])
+    knock = np.linalg.norm(np.subtract(joint["perturb"]["tcp_after"], joint["perturb"]["tcp_from"]))
+    assert 0.01 < knock < CoReConfig().anchor_delta_tcp
+    first = joint["recoveries"][0]
+    assert first["anchor_step"] < joint["perturb_step"] < first["trigger_step"]
+    assert joint["success"], joint["recoveries"]
+    assert all(r["anchor_step"] > tcp["perturb_step"] for r in tcp["recoveries"])
+    assert len(tcp["recoveries"]) >= 2 and not tcp["success"]
+
+
 def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
-    from corevla.bench.perturbation import moved_by_perturbation, plot_restored, plot_timing
+    from corevla.bench.perturbation import (episode_id, moved_by_perturbation, plot_restored, plot_timing,
+                                            store_contents, write_outputs)
 
     def r(m, seed, ok, valid=True):
         return dict(method=m, task="pick+drop", timing="mid", seed=seed, success=ok, valid=valid, perturb_step=20,
@@ -125,7 +148,7 @@ def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
     recs = [r("bare", 0, False), r("core", 0, True), r("bare", 1, True), r("core", 1, False, valid=False),
             r("bare", 2, False), r("core", 2, True)]
     md = table_markdown(recs, ["bare", "core"], ["pick+drop"], ["mid"])
-    assert "| pick+drop bare | 0 (2) | 0.0 |" in md and "| pick+drop core | 100 (2) | 100.0 |" in md
+    assert "| pick+drop | bare | 0 (2) | 0.0 |" in md and "| pick+drop | core | 100 (2) | 100.0 |" in md
     # summary: seed 1 is left out for both; two core recoveries, both anchored before the drop
     assert "| core | 100.0 | 100.0 | 2 | 1.00 | 2 of 2 | 1.00 | 0 | 0.50 |" in md  # the families run only
     png = plot_timing(recs, ["bare", "core"], ["pick+drop"], ["mid"], tmp_path / "t.png")
@@ -135,6 +158,28 @@ def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
     assert moved_by_perturbation(dict(perturbation="rearrange", perturb=dict(n_moved=3))) == 3
     assert moved_by_perturbation(dict(perturbation="displace", perturb={})) == 1
     assert moved_by_perturbation(dict(perturbation="collision", perturb={})) is None
+    page = write_outputs(tmp_path, recs, ["bare", "core"], ["pick+drop"], ["mid"])
+    text = page.read_text()
+    assert "<td>pick+drop</td><td>core</td><td>100 (2)</td>" in text and 'src="restored.png"' in text
+    for f in ("table.md", "success.md", "success.csv", "recoveries.md", "recoveries.csv", "success_by_timing.png",
+              "restored.png"):
+        assert (tmp_path / f).stat().st_size > 0, f
+    assert (tmp_path / "success.csv").read_text().splitlines()[2] == "pick+drop,core,100 (2),100.0"
+    assert store_contents(list(reversed(recs))) == (["bare", "core"], ["pick+drop"], ["mid"])
+    # `corevla perturb report` writes the same from a store, running nothing
+    from corevla.bench.store import seal
+    from corevla.cli import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    with pytest.raises(SystemExit, match="no .*results.jsonl: --out must be the folder of a `corevla perturb run`"):
+        main(["perturb", "report", "--out", str(run)])
+    sealed = [seal(dict(r, episode_id=episode_id("p", r["method"], r["task"], r["timing"], r["seed"]))) for r in recs]
+    (run / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in sealed))
+    with pytest.raises(SystemExit, match="methods must start with bare"):
+        main(["perturb", "report", "--out", str(run), "--method", "core"])
+    assert main(["perturb", "report", "--out", str(run)]) == 0
+    assert (run / "index.html").read_text() == text and (run / "table.md").read_text() == md
 
 
 @pytest.mark.parametrize("args, message", [
@@ -165,7 +210,6 @@ def test_a_clean_reference_of_the_wrong_shape_is_refused():
         ctl.set_clean_reference(np.zeros((10, 7)), {"red": np.zeros((9, 7))})
     with pytest.raises(ValueError, match="finite"):
         ctl.set_clean_reference(np.full((10, 7), np.nan))
-    from corevla.config import CoReConfig
 
     with pytest.raises(ValueError, match="anchor_space must be 'tcp' or 'joint'"):
         CoReController(load_policy(policy), load_bank(bank), config=dataclasses.replace(CoReConfig(), anchor_space="x"))
@@ -203,7 +247,7 @@ def test_a_method_added_later_runs_only_its_own_episodes(tmp_path):
     assert sorted(r["method"] for r in both) == ["bare", "core"]
     assert (tmp_path / "results.jsonl").read_bytes().startswith(lines)  # the bare record was not rerun
     assert len(ResultStore(tmp_path / "results.jsonl").records()) == 2
-    assert "| pick+displace core | 100 (1) |" in (tmp_path / "table.md").read_text()
+    assert "| pick+displace | core | 100 (1) |" in (tmp_path / "table.md").read_text()
     assert (tmp_path / "success_by_timing.png").is_file()
 
 

@@ -84,7 +84,7 @@ def test_methods_are_checked_before_the_manifest_and_conformal_is_a_suffix(tmp_p
     assert parse_method("core-no-subset+conformal") == ("core-no-subset", "conformal", False, "joint")
     assert parse_method("core+oracle") == ("core", "quantile", True, "joint")
     assert parse_method("core+oracle+conformal") == parse_method("core+conformal+oracle") == ("core", "conformal", True, "joint")
-    assert parse_method("core+tcp") == parse_method("core+tcp") == ("core", "quantile", False, "tcp")
+    assert parse_method("core+tcp") == ("core", "quantile", False, "tcp")
     assert parse_method("core+oracle+tcp") == ("core", "quantile", True, "tcp")
     with pytest.raises(ValueError, match=r"default since session 49: drop '\+joint'"):
         parse_method("core+joint")  # retired: the joint-space anchor is the default now

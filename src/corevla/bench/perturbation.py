@@ -27,10 +27,12 @@ from __future__ import annotations
 import json
 import time
 from datetime import date
+from pathlib import Path
 
 import numpy as np
 
 from corevla.bench.episode import finish_record
+from corevla.bench.tables import Table
 from corevla.config import CoReConfig
 from corevla.envs.langswitch import perturb as P
 from corevla.envs.langswitch.env import GRIPPER_OPEN
@@ -274,8 +276,6 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
     a method added later runs on the seeds already scanned. With ``policy_server``
     (``ws://host:port`` of ``corevla serve``) every method queries that server, and
     ``policy`` only names the records and keys the phase table."""
-    from pathlib import Path
-
     from tqdm import tqdm
 
     from corevla.bench.runner import make_pool
@@ -343,10 +343,7 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
     finally:
         pool.close()
     recs = list(have.values())
-    (out / "table.md").write_text(table_markdown(recs, methods, tasks, timings))
-    plot_timing(recs, methods, tasks, timings, out / "success_by_timing.png")
-    if any(m not in ("bare", BARE_AS_CORE) for m in methods):
-        plot_restored(recs, methods, tasks, timings, out / "restored.png")
+    write_outputs(out, recs, methods, tasks, timings)
     return recs
 
 
@@ -430,34 +427,31 @@ def plot_restored(recs: list[dict], methods: list[str], tasks: list[str], timing
     return str(path)
 
 
-def table_markdown(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> str:
+def success_table(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> Table:
     """Success (%) per task and timing, per method, over the seeds every method ran validly."""
-    head = "| task | " + " | ".join(f"{tm}" for tm in timings) + " | mean |"
-    lines = [f"Post-perturbation success (%), paired seeds; cells: {', '.join(methods)} (n)", "", head,
-             "|---|" + "---|" * (len(timings) + 1)]
+    rows = []
     for t in tasks:
         for m in methods:
-            vals = []
-            cells = []
+            vals, cells = [], []
             for tm in timings:
                 ok = paired_success(recs, methods, t, tm)[m]
-                rate = 100.0 * sum(ok) / len(ok) if ok else float("nan")
-                vals.append(rate)
-                cells.append(f"{rate:.0f} ({len(ok)})" if ok else "-")
+                vals.append(100.0 * sum(ok) / len(ok) if ok else float("nan"))
+                cells.append(f"{vals[-1]:.0f} ({len(ok)})" if ok else "-")
             mean = np.nanmean(vals) if any(np.isfinite(vals)) else float("nan")
-            lines.append(f"| {t} {m} | " + " | ".join(cells) + f" | {mean:.1f} |")
-    lines += ["", *recovery_summary(recs, methods, tasks, timings)]
-    return "\n".join(lines) + "\n"
+            rows.append([t, m, *cells, f"{mean:.1f}"])
+    return Table("Post-perturbation success (%)", ["task", "method", *timings, "mean"], rows,
+                 ["Paired seeds: a seed enters a cell when every method's episode on it is valid; (n) per cell."])
 
 
-def recovery_summary(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> list[str]:
+def recovery_table(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> Table:
     """Per method over the paired episodes: success per family and overall, and for the
     recovery methods what the recoveries did (anchor before the perturbation, objects
     restored, triggers before the perturbation, planning time)."""
     fams = [f for f in P.FAMILIES if any(P.parse_task(t)[1] == f for t in tasks)]
-    out = ["| method | " + " | ".join(P.FAMILIES[f] for f in fams) + " | all | episodes | recoveries / ep | "
-           "anchored before the perturbation | restored / ep | triggers before the perturbation | planning median s |",
-           "|---|" + "---|" * (len(fams) + 7)]
+    header = ["method", *(P.FAMILIES[f] for f in fams), "all", "episodes", "recoveries / ep",
+              "anchored before the perturbation", "restored / ep", "triggers before the perturbation",
+              "planning median s"]
+    rows = []
     for m in methods:
         eps, fam_ok = [], {f: [] for f in fams}
         for t in tasks:
@@ -478,6 +472,46 @@ def recovery_summary(recs: list[dict], methods: list[str], tasks: list[str], tim
             extra = [f"{len(rec) / max(len(eps), 1):.2f}", f"{len(before)} of {len(rec)}",
                      f"{sum(e.get('n_restored', 0) for e in eps) / max(len(eps), 1):.2f}", str(len(early)),
                      f"{np.median(plan):.2f}" if plan else "-"]
-        out.append(f"| {m} | " + " | ".join(cells) + f" | {100.0 * np.mean(ok) if ok else float('nan'):.1f} | "
-                   f"{len(eps)} | " + " | ".join(extra) + " |")
-    return out
+        rows.append([m, *cells, f"{100.0 * np.mean(ok) if ok else float('nan'):.1f}", str(len(eps)), *extra])
+    return Table("Per method, over the paired episodes", header, rows)
+
+
+def table_markdown(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> str:
+    """``table.md``: the success table, then the per-method summary."""
+    return "\n".join(t.markdown() for t in (success_table(recs, methods, tasks, timings),
+                                            recovery_table(recs, methods, tasks, timings)))
+
+
+def store_contents(recs: list[dict]) -> tuple[list[str], list[str], list[str]]:
+    """The methods (bare, bare-k8, then the others in order of appearance), tasks and timings
+    of a store."""
+    methods = list(dict.fromkeys(r["method"] for r in recs))
+    methods = sorted(methods, key=lambda m: (m != "bare", m != BARE_AS_CORE))
+    tasks = list(dict.fromkeys(r["task"] for r in recs))
+    timings = [tm for tm in P.TIMINGS if any(r["timing"] == tm for r in recs)]
+    return methods, tasks, timings
+
+
+def write_outputs(out, recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> Path:
+    """A run folder's tables (``table.md``; ``success`` and ``recoveries`` as .md and .csv),
+    figures (``success_by_timing.png``, ``restored.png`` with a recovery method) and
+    ``index.html``, the page that shows them. Returns the page."""
+    from corevla.bench.report import perturbation_page
+
+    out = Path(out)
+    tables = {"success": success_table(recs, methods, tasks, timings),
+              "recoveries": recovery_table(recs, methods, tasks, timings)}
+    for stem, t in tables.items():
+        (out / f"{stem}.md").write_text(t.markdown())
+        (out / f"{stem}.csv").write_text(t.csv())
+    (out / "table.md").write_text("\n".join(t.markdown() for t in tables.values()))
+    figures = {"success_by_timing": "Success per injection timing, per family (paired seeds)"}
+    plot_timing(recs, methods, tasks, timings, out / "success_by_timing.png")
+    if any(m not in ("bare", BARE_AS_CORE) for m in methods):
+        plot_restored(recs, methods, tasks, timings, out / "restored.png")
+        figures["restored"] = "Objects restored per episode, beside the cubes the perturbation moved"
+    n_valid = sum(1 for r in recs if r["valid"])
+    title = f"LangSwitch perturbations: {', '.join(tasks)}"
+    page = out / "index.html"
+    page.write_text(perturbation_page(title, tables, figures, len(recs), n_valid))
+    return page

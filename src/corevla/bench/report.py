@@ -159,6 +159,30 @@ def write_report(dirs: list[Path], out: Path | None = None, title: str = "LangSw
     return out
 
 
+def perturbation_page(title: str, tables: dict[str, Table], figures: dict[str, str], n_records: int,
+                      n_valid: int) -> str:
+    """``index.html`` of a ``corevla perturb run`` folder: its tables (each beside its .md
+    and .csv, written by the caller) and figures (``{stem}.png``, with their captions)."""
+    e = html.escape
+    figs = "".join(f'<figure><img src="{s}.png" alt="{e(c)}"><figcaption>{e(c)}</figcaption></figure>'
+                   for s, c in figures.items())
+    links = " · ".join([f'<a href="{s}.md">{s}.md</a> <a href="{s}.csv">(csv)</a>' for s in tables]
+                       + [f'<a href="{s}.png">{s}.png</a>' for s in figures]
+                       + ['<a href="table.md">table.md</a>', '<a href="results.jsonl">results.jsonl</a>'])
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{e(title)}</title>
+<link rel="icon" href="data:,"><style>{CSS}</style></head>
+<body>
+<h1>{e(title)}</h1>
+<p>{n_records} stored episodes, {n_valid} valid; a seed enters the tables when every method's episode on it is
+valid (docs/perturbations.md, "Protocol").</p>
+<p class="files">Files: {links}</p>
+{"".join(_html_table(t, s) for s, t in tables.items())}
+<section id="figures"><h2>Figures</h2>{figs}</section>
+</body></html>
+"""
+
+
 def _write_episodes_csv(records: list[dict], path: Path) -> None:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
