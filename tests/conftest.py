@@ -19,21 +19,31 @@ try:
 except ImportError:  # pragma: no cover
     pass
 
-_BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+_ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_benchmark(name: str):
-    """``benchmarks/NAME.py`` as a module, loaded once and registered in ``sys.modules``
-    (dataclasses, and benchmarks that import a sibling, look it up there)."""
+def _load_script(folder: str, name: str):
+    """``FOLDER/NAME.py`` (``benchmarks`` or ``tools``) as a module, loaded once and registered
+    in ``sys.modules`` (dataclasses, and scripts that import a sibling, look it up there)."""
     if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, _BENCHMARKS / f"{name}.py")
+        spec = importlib.util.spec_from_file_location(name, _ROOT / folder / f"{name}.py")
         mod = importlib.util.module_from_spec(spec)
         sys.modules[name] = mod
         spec.loader.exec_module(mod)
     return sys.modules[name]
 
 
+def _load_benchmark(name: str):
+    return _load_script("benchmarks", name)
+
+
 @pytest.fixture
 def load_benchmark():
     """A benchmark script as a module: ``load_benchmark("bench_detection")``."""
     return _load_benchmark
+
+
+@pytest.fixture
+def load_tool():
+    """A script of ``tools/`` as a module: ``load_tool("real_suite_table")``."""
+    return lambda name: _load_script("tools", name)

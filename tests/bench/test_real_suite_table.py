@@ -1,23 +1,12 @@
 """tools/real_suite_table.py: the paper's real-xArm6 table from the committed stores."""
 
-import importlib.util
 import re
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("real_suite_table", ROOT / "tools" / "real_suite_table.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_every_condition_pairs_at_least_20_episodes_and_the_deltas_add_up():
-    t = _tool()
+def test_every_condition_pairs_at_least_20_episodes_and_the_deltas_add_up(load_tool):
+    t = load_tool("real_suite_table")
     md = t.table()
     rows = [line for line in md.splitlines() if line.startswith("| ") and "/20 |" in line]
     assert len(rows) == len(t.CONDITIONS) == 5
@@ -28,7 +17,7 @@ def test_every_condition_pairs_at_least_20_episodes_and_the_deltas_add_up():
     assert md.count("/50") == 3  # the nominal row: pick, place, push over 50 episodes each
 
 
-def test_a_task_missing_from_a_store_is_a_clear_error():
-    t = _tool()
+def test_a_task_missing_from_a_store_is_a_clear_error(load_tool):
+    t = load_tool("real_suite_table")
     with pytest.raises(SystemExit, match="no paired valid episodes of stack-stack"):
         t.paired([], [], "stack-stack")

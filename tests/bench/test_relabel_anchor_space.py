@@ -1,23 +1,12 @@
 """tools/relabel_anchor_space.py: session 49's renaming of the perturbation stores' methods
 when the joint-space anchor became the default."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
 from corevla.bench.perturbation import episode_id
 from corevla.bench.store import ResultStore, seal
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("relabel_anchor_space", ROOT / "tools" / "relabel_anchor_space.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _rec(method, seed=0):
@@ -25,8 +14,8 @@ def _rec(method, seed=0):
                      seed=seed, success=method != "bare", episode_id=episode_id("p", method, "pick+collision", "mid", seed)))
 
 
-def test_tcp_rows_gain_the_suffix_joint_rows_lose_theirs_and_the_records_stay_sealed(tmp_path):
-    t = _tool()
+def test_tcp_rows_gain_the_suffix_joint_rows_lose_theirs_and_the_records_stay_sealed(tmp_path, load_tool):
+    t = load_tool("relabel_anchor_space")
     assert [t.new_name(m) for m in ("bare", "bare-k8", "core", "core+oracle", "core-no-subset", "core+joint")] == [
         "bare", "bare-k8", "core+tcp", "core+oracle+tcp", "core-no-subset+tcp", "core"]
     old = [_rec("bare"), _rec("core"), _rec("core+joint"), _rec("core+oracle", seed=1)]

@@ -1,23 +1,11 @@
 """tools/fork_lift_check.py: snippets that start low and climb are counted, others not."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("fork_lift_check", ROOT / "tools" / "fork_lift_check.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_climbs_needs_a_low_start_and_a_rise_within_the_window():
-    t = _tool()
+def test_climbs_needs_a_low_start_and_a_rise_within_the_window(load_tool):
+    t = load_tool("fork_lift_check")
     assert t.climbs(np.array([0.05, 0.06, 0.09, 0.14]), low=0.12, rise=0.03, frames=20) == (True, True)
     assert t.climbs(np.array([0.05, 0.05, 0.04, 0.02]), low=0.12, rise=0.03, frames=20) == (True, False)
     assert t.climbs(np.array([0.14, 0.20]), low=0.12, rise=0.03, frames=20) == (False, False)
@@ -28,7 +16,7 @@ def test_climbs_needs_a_low_start_and_a_rise_within_the_window():
     assert t.climbs(z, low=0.12, rise=0.03, frames=20) == (True, True)
 
 
-def test_count_reads_a_lerobot_dataset_and_uses_forward_kinematics(tmp_path):
+def test_count_reads_a_lerobot_dataset_and_uses_forward_kinematics(tmp_path, load_tool):
     pa = pytest.importorskip("pyarrow")
     import pyarrow.parquet as pq
 
@@ -36,7 +24,7 @@ def test_count_reads_a_lerobot_dataset_and_uses_forward_kinematics(tmp_path):
     from corevla.geometry import pose_matrix
     from corevla.synth.arm import ArmModel
 
-    t = _tool()
+    t = load_tool("fork_lift_check")
     arm = ArmModel(base_pose=pose_matrix(np.array([L.ROBOT_BASE_X, 0.0, 0.0]), np.array([1.0, 0, 0, 0])))
     # joint 3 (xArm6 "joint3") raises the forearm: find two configurations 5 cm apart in TCP z
     q_low = np.array([0.0, 0.6, -0.6, 0.0, 1.5, 0.0, 0.0])

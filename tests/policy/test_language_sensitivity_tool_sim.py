@@ -1,6 +1,5 @@
 """tools/latent_language_sensitivity.py: latents under the new and the old instruction after a switch."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -13,17 +12,10 @@ ROOT = Path(__file__).resolve().parents[2]
 TOOL = ROOT / "tools" / "latent_language_sensitivity.py"
 
 
-def _tool():
-    spec = importlib.util.spec_from_file_location("latent_language_sensitivity", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_sensitivity_is_the_instruction_shift_over_the_episode_spread():
+def test_sensitivity_is_the_instruction_shift_over_the_episode_spread(load_tool):
     rng = np.random.default_rng(0)
     new = rng.normal(size=(20, 8))
-    tool = _tool()
+    tool = load_tool("latent_language_sensitivity")
     assert tool.sensitivity(new, new) == 0.0
     spread = np.linalg.norm(new - new.mean(0), axis=-1).mean()
     shift = np.zeros(8)

@@ -1,6 +1,5 @@
 """tools/fidelity_attribution.py: same-noise rollouts on mixed observations, one JSON line per anchor."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -33,16 +32,14 @@ def test_attribution_rejects_an_unknown_variant(tmp_path):
     assert run.returncode != 0 and "unknown variants ['wrist']" in run.stderr
 
 
-def test_warp_of_the_anchor_wrist_frame(load_benchmark):
+def test_warp_of_the_anchor_wrist_frame(load_benchmark, load_tool):
     """At the anchor's own joints the warp gives back the frame's background pixels; at other
     joints it covers less (what the view newly sees is left to the synthesizer)."""
     from corevla.envs.langswitch.env import LangSwitchEnv
     from corevla.synth.ego import background_pixels
 
     sf = load_benchmark("bench_synth_fidelity")
-    spec = importlib.util.spec_from_file_location("fidelity_attribution", TOOL)
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("fidelity_attribution")
     env = LangSwitchEnv(camera_size=128)
     try:
         _, _, a, _ = next(iter(sf.iter_anchors(env, 1, set(), capture_every=8)))
