@@ -403,9 +403,12 @@ def plot_restored(recs: list[dict], methods: list[str], tasks: list[str], timing
     plt = _plt()
     fams = [f for f in P.FAMILIES if any(P.parse_task(t)[1] == f for t in tasks)]
     rec_methods = [m for m in methods if m not in ("bare", BARE_AS_CORE)]
-    width = 0.8 / (len(rec_methods) + 1)
+    # the grey "moved" bar only where a family moves cubes (not Arm Collision, Grasp Failure)
+    moves = any(moved_by_perturbation(r) is not None for r in recs if P.parse_task(r["task"])[1] in fams)
+    bars = [None, *rec_methods] if moves else rec_methods
+    width = 0.8 / len(bars)
     fig, ax = plt.subplots(figsize=(2.4 + 1.6 * len(fams), 3.8))
-    for j, m in enumerate([None, *rec_methods]):
+    for j, m in enumerate(bars):
         ys = []
         for fam in fams:
             eps = [e for t in tasks if P.parse_task(t)[1] == fam for tm in timings
@@ -415,7 +418,7 @@ def plot_restored(recs: list[dict], methods: list[str], tasks: list[str], timing
                 ys.append(np.mean(moved) if eps and None not in moved else np.nan)
             else:
                 ys.append(np.mean([e.get("n_restored", 0) for e in eps]) if eps else np.nan)
-        ax.bar(np.arange(len(fams)) + (j - len(rec_methods) / 2) * width, ys, width,
+        ax.bar(np.arange(len(fams)) + (j - (len(bars) - 1) / 2) * width, ys, width,
                label="moved by the perturbation" if m is None else f"{m}: restored", color="0.75" if m is None else None)
     ax.set_xticks(np.arange(len(fams)), [P.FAMILIES[f] for f in fams])
     ax.set_ylabel("cubes per episode")
