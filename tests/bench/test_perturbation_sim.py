@@ -143,6 +143,7 @@ def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
     def r(m, seed, ok, valid=True):
         return dict(method=m, task="pick+drop", timing="mid", seed=seed, success=ok, valid=valid, perturb_step=20,
                     recoveries=[] if m == "bare" else [dict(anchor_step=10, trigger_step=40, planning_s=0.5)],
+                    post_handoff_steps=None if m == "bare" else 20 + 20 * seed,
                     n_restored=0 if m == "bare" else 1)
 
     recs = [r("bare", 0, False), r("core", 0, True), r("bare", 1, True), r("core", 1, False, valid=False),
@@ -150,7 +151,7 @@ def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
     md = table_markdown(recs, ["bare", "core"], ["pick+drop"], ["mid"])
     assert "| pick+drop | bare | 0 (2) | 0.0 |" in md and "| pick+drop | core | 100 (2) | 100.0 |" in md
     # summary: seed 1 is left out for both; two core recoveries, both anchored before the drop
-    assert "| core | 100.0 | 100.0 | 2 | 1.00 | 2 of 2 | 1.00 | 0 | 0.50 |" in md  # the families run only
+    assert "| core | 100.0 | 100.0 | 2 | 1.00 | 2 of 2 | 1.00 | 0 | 0.50 | 40.0 |" in md  # seeds 0 and 2: 20 and 60 steps
     png = plot_timing(recs, ["bare", "core"], ["pick+drop"], ["mid"], tmp_path / "t.png")
     assert (tmp_path / "t.png").stat().st_size > 1000 and png.endswith("t.png")
     plot_restored(recs, ["bare", "core"], ["pick+drop"], ["mid"], tmp_path / "r.png")

@@ -453,7 +453,7 @@ def recovery_table(recs: list[dict], methods: list[str], tasks: list[str], timin
     fams = [f for f in P.FAMILIES if any(P.parse_task(t)[1] == f for t in tasks)]
     header = ["method", *(P.FAMILIES[f] for f in fams), "all", "episodes", "recoveries / ep",
               "anchored before the perturbation", "restored / ep", "triggers before the perturbation",
-              "planning median s"]
+              "planning median s", "post-handoff steps"]
     rows = []
     for m in methods:
         eps, fam_ok = [], {f: [] for f in fams}
@@ -469,12 +469,16 @@ def recovery_table(recs: list[dict], methods: list[str], tasks: list[str], timin
         ok = [e["success"] for e in eps]
         cells = [f"{100.0 * np.mean(v):.1f}" if v else "-" for v in fam_ok.values()]
         if m in ("bare", BARE_AS_CORE):
-            extra = ["-"] * 5
+            extra = ["-"] * 6
         else:
             plan = [x["planning_s"] for x in rec]
+            # the ablation's measure: control steps after the first trigger, recovery motion
+            # excluded, over the successful episodes with a recovery
+            post = [e["post_handoff_steps"] for e in eps
+                    if e["success"] and e.get("recoveries") and e.get("post_handoff_steps") is not None]
             extra = [f"{len(rec) / max(len(eps), 1):.2f}", f"{len(before)} of {len(rec)}",
                      f"{sum(e.get('n_restored', 0) for e in eps) / max(len(eps), 1):.2f}", str(len(early)),
-                     f"{np.median(plan):.2f}" if plan else "-"]
+                     f"{np.median(plan):.2f}" if plan else "-", f"{np.mean(post):.1f}" if post else "-"]
         rows.append([m, *cells, f"{100.0 * np.mean(ok) if ok else float('nan'):.1f}", str(len(eps)), *extra])
     return Table("Per method, over the paired episodes", header, rows)
 
