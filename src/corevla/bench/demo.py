@@ -109,6 +109,7 @@ def _score_plot(core, spec, out: Path) -> Path | None:
         tasks=tuple(r.task for r in hist),
         switch_query=core.switch_query if core.switch_query is not None else core.perturb_query,
         events=tuple(r.event for r in hist if r.event is not None),
+        event_label="switch" if core.switch_query is not None else "perturbation",
     )
     return plot_scores([tr], out / "scores.png")
 

@@ -53,6 +53,7 @@ class EpisodeTrace:
     tasks: tuple[str, ...]
     switch_query: int | None
     events: tuple[TriggerEvent, ...]
+    event_label: str = "switch"  # what happened at switch_query ("perturbation" in corevla perturb)
 
 
 def run_episode(detector: Detector, episode: LabelledEpisode) -> EpisodeTrace:
@@ -235,7 +236,7 @@ def plot_scores(traces: list[EpisodeTrace], path: str | Path, title: str | None 
         ax.step(t, tr.thresholds, where="mid", color="C3", lw=1.0, label=f"$\\tau_k$ ({tr.kind})")
         ax.step(t, 0.9 * tr.thresholds, where="mid", color="C3", lw=0.7, ls=":", label="0.9 $\\tau_k$")
         if tr.switch_query is not None:
-            ax.axvline(tr.switch_query, color="k", ls="--", lw=0.9, label="switch")
+            ax.axvline(tr.switch_query, color="k", ls="--", lw=0.9, label=tr.event_label)
         for e in tr.events:
             ax.plot(e.query_index, e.score, marker="v", color="C1", ms=8, ls="none")
         ax.set_ylabel("score")
