@@ -449,7 +449,7 @@ def success_table(recs: list[dict], methods: list[str], tasks: list[str], timing
 def recovery_table(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> Table:
     """Per method over the paired episodes: success per family and overall, and for the
     recovery methods what the recoveries did (anchor before the perturbation, objects
-    restored, triggers before the perturbation, planning time)."""
+    restored, triggers before the perturbation, planning time, post-handoff steps)."""
     fams = [f for f in P.FAMILIES if any(P.parse_task(t)[1] == f for t in tasks)]
     header = ["method", *(P.FAMILIES[f] for f in fams), "all", "episodes", "recoveries / ep",
               "anchored before the perturbation", "restored / ep", "triggers before the perturbation",
@@ -483,10 +483,18 @@ def recovery_table(recs: list[dict], methods: list[str], tasks: list[str], timin
     return Table("Per method, over the paired episodes", header, rows)
 
 
+def _tables(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> dict[str, Table]:
+    return {"success": success_table(recs, methods, tasks, timings),
+            "recoveries": recovery_table(recs, methods, tasks, timings)}
+
+
+def _joined(tables: dict[str, Table]) -> str:
+    return "\n".join(t.markdown() for t in tables.values())
+
+
 def table_markdown(recs: list[dict], methods: list[str], tasks: list[str], timings: list[str]) -> str:
     """``table.md``: the success table, then the per-method summary."""
-    return "\n".join(t.markdown() for t in (success_table(recs, methods, tasks, timings),
-                                            recovery_table(recs, methods, tasks, timings)))
+    return _joined(_tables(recs, methods, tasks, timings))
 
 
 def store_contents(recs: list[dict]) -> tuple[list[str], list[str], list[str]]:
@@ -506,12 +514,11 @@ def write_outputs(out, recs: list[dict], methods: list[str], tasks: list[str], t
     from corevla.bench.report import perturbation_page
 
     out = Path(out)
-    tables = {"success": success_table(recs, methods, tasks, timings),
-              "recoveries": recovery_table(recs, methods, tasks, timings)}
+    tables = _tables(recs, methods, tasks, timings)
     for stem, t in tables.items():
         (out / f"{stem}.md").write_text(t.markdown())
         (out / f"{stem}.csv").write_text(t.csv())
-    (out / "table.md").write_text("\n".join(t.markdown() for t in tables.values()))
+    (out / "table.md").write_text(_joined(tables))
     figures = {"success_by_timing": "Success per injection timing, per family (paired seeds)"}
     plot_timing(recs, methods, tasks, timings, out / "success_by_timing.png")
     if any(m not in ("bare", BARE_AS_CORE) for m in methods):
