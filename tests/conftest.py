@@ -1,5 +1,6 @@
 """Shared fixtures. Real-simulator fixtures are module-scoped: one ManiSkill env per module."""
 
+import functools
 import importlib.util
 import os
 import sys
@@ -33,17 +34,13 @@ def _load_script(folder: str, name: str):
     return sys.modules[name]
 
 
-def _load_benchmark(name: str):
-    return _load_script("benchmarks", name)
-
-
 @pytest.fixture
 def load_benchmark():
     """A benchmark script as a module: ``load_benchmark("bench_detection")``."""
-    return _load_benchmark
+    return functools.partial(_load_script, "benchmarks")
 
 
 @pytest.fixture
 def load_tool():
     """A script of ``tools/`` as a module: ``load_tool("real_suite_table")``."""
-    return lambda name: _load_script("tools", name)
+    return functools.partial(_load_script, "tools")

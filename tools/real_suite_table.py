@@ -11,8 +11,9 @@ the store (shallow, mid, deep) counts, as the paper stratifies its 20 real trial
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from corevla.bench.store import ResultStore
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
@@ -29,8 +30,9 @@ NOMINAL = ("noswitch_s33_four_seed1000_s40", {"pick": 19, "place": 19, "push": 2
 
 
 def _records(store: str) -> list[dict]:
+    """The sealed records of an eval store (``episodes.jsonl``) or a perturbation store."""
     name = "episodes.jsonl" if (RESULTS / store / "episodes.jsonl").is_file() else "results.jsonl"
-    return [json.loads(line) for line in (RESULTS / store / name).read_text().splitlines() if line.strip()]
+    return ResultStore(RESULTS / store / name).records()
 
 
 def paired(recs_a: list[dict], recs_b: list[dict], task: str) -> tuple[int, int, int]:

@@ -22,10 +22,11 @@ from __future__ import annotations
 
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 from corevla.bench.perturbation import BARE_AS_CORE, episode_id
-from corevla.bench.store import seal
+from corevla.bench.store import ResultStore, seal
 
 
 def new_name(method: str) -> str:
@@ -38,24 +39,24 @@ def new_name(method: str) -> str:
 
 def relabel(folder: Path) -> dict[str, int]:
     path = folder / "results.jsonl"
-    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    recs = ResultStore(path).records()  # every seal verified before any is made again
     if any("relabelled_from" in r for r in recs):
         raise SystemExit(f"{path}: already relabelled (records carry relabelled_from); nothing done")
-    counts: dict[str, int] = {}
+    counts: Counter[str] = Counter()
     out = []
     for r in recs:
         m = new_name(r["method"])
         if m != r["method"]:
+            counts[f"{r['method']} -> {m}"] += 1
             r = dict(r, relabelled_from=r["method"], method=m,
                      episode_id=episode_id(r["policy"], m, r["task"], r["timing"], r["seed"]))
-            counts[f"{r['relabelled_from']} -> {m}"] = counts.get(f"{r['relabelled_from']} -> {m}", 0) + 1
         out.append(seal(r))
     if len({r["episode_id"] for r in out}) != len(out):
         raise SystemExit(f"{path}: relabelling would give two records one id; nothing done")
     tmp = path.with_suffix(".jsonl.tmp")
     tmp.write_text("".join(json.dumps(r, sort_keys=True, ensure_ascii=False) + "\n" for r in out))
     tmp.replace(path)
-    return counts
+    return dict(counts)
 
 
 if __name__ == "__main__":

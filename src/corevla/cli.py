@@ -193,11 +193,12 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
 
     if a.out is None:
         raise ValueError("--out is required")
-    methods = _csv(a.method or "bare,core")
+    a.method = a.method or "bare,core"
+    methods = _csv(a.method)
     recovery = [m for m in methods if m not in ("bare", perturbation.BARE_AS_CORE)]
     bank = a.bank or (default_bank(a.policy) if recovery else None)
     if bank is None and recovery:
-        raise ValueError(f"{a.method or 'bare,core'} needs a detection bank: pass --bank or make one with `corevla calibrate`")
+        raise ValueError(f"{a.method} needs a detection bank: pass --bank or make one with `corevla calibrate`")
     perturbation.run_perturbation(a.policy, methods, _csv(a.tasks), _csv(a.timings), a.episodes, Path(a.out),
                                   workers=a.workers, bank=bank, seed_start=a.seed_start,
                                   seed_stop=a.seed_start + a.seed_scan, policy_server=a.policy_server)

@@ -17,6 +17,7 @@ from corevla.envs.langswitch.primitives import Primitives
 from corevla.geometry import pose_matrix
 from corevla.types import ObjectPose
 
+
 def langswitch_arm_model():
     """A new pinocchio model of the xArm6 + Robotiq (URDF, meshes) with its base where
     LangSwitch mounts it. Each user keeps its own: the model's FK buffers are not shared."""
