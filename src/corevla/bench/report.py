@@ -159,6 +159,26 @@ def write_report(dirs: list[Path], out: Path | None = None, title: str = "LangSw
     return out
 
 
+def _file_links(tables, pngs, extra: list[tuple[str, str]]) -> str:
+    """The "Files:" line: each table's .md and .csv, each figure's .png, then ``extra``."""
+    return " · ".join([f'<a href="{s}.md">{s}.md</a> <a href="{s}.csv">(csv)</a>' for s in tables]
+                      + [f'<a href="{s}.png">{s}.png</a>' for s in pngs]
+                      + [f'<a href="{href}">{text}</a>' for href, text in extra])
+
+
+def _page(title: str, body: str) -> str:
+    """A whole HTML page: head with the report's CSS, the title as h1, then ``body``."""
+    e = html.escape
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{e(title)}</title>
+<link rel="icon" href="data:,"><style>{CSS}</style></head>
+<body>
+<h1>{e(title)}</h1>
+{body}
+</body></html>
+"""
+
+
 def perturbation_page(title: str, tables: dict[str, Table], figures: dict[str, str], n_records: int,
                       n_valid: int) -> str:
     """``index.html`` of a ``corevla perturb run`` folder: its tables (each beside its .md
@@ -166,21 +186,12 @@ def perturbation_page(title: str, tables: dict[str, Table], figures: dict[str, s
     e = html.escape
     figs = "".join(f'<figure><img src="{s}.png" alt="{e(c)}"><figcaption>{e(c)}</figcaption></figure>'
                    for s, c in figures.items())
-    links = " · ".join([f'<a href="{s}.md">{s}.md</a> <a href="{s}.csv">(csv)</a>' for s in tables]
-                       + [f'<a href="{s}.png">{s}.png</a>' for s in figures]
-                       + ['<a href="table.md">table.md</a>', '<a href="results.jsonl">results.jsonl</a>'])
-    return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>{e(title)}</title>
-<link rel="icon" href="data:,"><style>{CSS}</style></head>
-<body>
-<h1>{e(title)}</h1>
-<p>{n_records} stored episodes, {n_valid} valid; a seed enters the tables when every method's episode on it is
+    links = _file_links(tables, figures, [("table.md", "table.md"), ("results.jsonl", "results.jsonl")])
+    return _page(title, f"""<p>{n_records} stored episodes, {n_valid} valid; a seed enters the tables when every method's episode on it is
 valid (docs/perturbations.md, "Protocol").</p>
 <p class="files">Files: {links}</p>
 {"".join(_html_table(t, s) for s, t in tables.items())}
-<section id="figures"><h2>Figures</h2>{figs}</section>
-</body></html>
-"""
+<section id="figures"><h2>Figures</h2>{figs}</section>""")
 
 
 def _write_episodes_csv(records: list[dict], path: Path) -> None:
@@ -237,19 +248,10 @@ def _html(title, infos, tables, figures, made, pairs, out: Path) -> str:
     )
     if n_video > len(videos):
         video_html += f'<p class="note">{n_video - len(videos)} more video(s) not embedded ({missing} missing on disk).</p>'
-    links = " · ".join(
-        [f'<a href="{s}.md">{s}.md</a> <a href="{s}.csv">(csv)</a>' for s in tables]
-        + [f'<a href="{s}.png">{s}.png</a>' for s in made]
-        + ['<a href="episodes.csv">episodes.csv</a>', '<a href="report.md">report.md</a>']
-    )
+    links = _file_links(tables, made, [("episodes.csv", "episodes.csv"), ("report.md", "report.md")])
     n = len(pairs)
     n_valid = sum(1 for r, _ in pairs if r.get("valid", True))
-    return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>{e(title)}</title>
-<link rel="icon" href="data:,"><style>{CSS}</style></head>
-<body>
-<h1>{e(title)}</h1>
-<p>{n} stored episodes, {n_valid} valid ({n - n_valid} invalid at run time, left out of the tables).</p>
+    return _page(title, f"""<p>{n} stored episodes, {n_valid} valid ({n - n_valid} invalid at run time, left out of the tables).</p>
 <p class="files">Files: {links}</p>
 <section id="runs"><h2>Runs</h2><div class="scroll"><table class="runs"><thead><tr><th>Folder</th><th>Manifest</th><th>Policy</th>
 <th>Methods</th><th>Episodes stored</th><th>Seeds skipped</th><th>Validity pass</th><th>Store problems</th></tr></thead>
@@ -257,6 +259,4 @@ def _html(title, infos, tables, figures, made, pairs, out: Path) -> str:
 {'<ul class="problem">' + "".join(problems) + "</ul>" if problems else ""}</section>
 {"".join(_html_table(t, s) for s, t in tables.items())}
 <section id="figures"><h2>Figures</h2>{"".join(figs)}</section>
-<section id="videos"><h2>Episode videos</h2>{video_html}</section>
-</body></html>
-"""
+<section id="videos"><h2>Episode videos</h2>{video_html}</section>""")
