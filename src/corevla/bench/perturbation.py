@@ -370,10 +370,11 @@ def plot_timing(recs: list[dict], methods: list[str], tasks: list[str], timings:
     fig, axes = plt.subplots(1, len(fams), figsize=(4.2 * len(fams), 3.4), squeeze=False)
     for ax, fam in zip(axes[0], fams):
         mine = [t for t in tasks if P.parse_task(t)[1] == fam]
+        cells = {(t, tm): paired_success(recs, methods, t, tm) for t in mine for tm in timings}
         for m in methods:
             ys = []
             for tm in timings:
-                ok = [x for t in mine for x in paired_success(recs, methods, t, tm)[m]]
+                ok = [x for t in mine for x in cells[(t, tm)][m]]
                 ys.append(100.0 * sum(ok) / len(ok) if ok else np.nan)
             ax.plot(timings, ys, marker="o", label=m)
         ax.set_title(f"{P.FAMILIES[fam]} ({', '.join(P.parse_task(t)[0] for t in mine)})")
@@ -434,10 +435,11 @@ def success_table(recs: list[dict], methods: list[str], tasks: list[str], timing
     """Success (%) per task and timing, per method, over the seeds every method ran validly."""
     rows = []
     for t in tasks:
+        by_timing = {tm: paired_success(recs, methods, t, tm) for tm in timings}  # one pairing per cell
         for m in methods:
             vals, cells = [], []
             for tm in timings:
-                ok = paired_success(recs, methods, t, tm)[m]
+                ok = by_timing[tm][m]
                 vals.append(100.0 * sum(ok) / len(ok) if ok else float("nan"))
                 cells.append(f"{vals[-1]:.0f} ({len(ok)})" if ok else "-")
             mean = np.nanmean(vals) if any(np.isfinite(vals)) else float("nan")
