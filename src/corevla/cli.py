@@ -99,7 +99,10 @@ def _eval_manifest(a: argparse.Namespace) -> int:
 def cmd_report(a: argparse.Namespace) -> int:
     from corevla.bench.report import write_report
 
-    out = write_report([Path(d) for d in a.dirs], Path(a.out) if a.out else None, title=a.title)
+    try:
+        out = write_report([Path(d) for d in a.dirs], Path(a.out) if a.out else None, title=a.title)
+    except FileNotFoundError as e:
+        raise SystemExit(f"corevla report: {e}") from None
     print(f"report written to {out / 'index.html'} (tables: {out}/*.md, *.csv; figures: {out}/*.png)")
     return 0
 
@@ -189,10 +192,11 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
         worker_setup()  # the phases are measured as the eval workers run the policy
         print(json.dumps(perturbation.measure_phases(a.policy, a.episodes, a.seed_start, _csv(a.skills)), indent=2))
         return 0
-    from corevla.bench.controllers import default_bank
+    from corevla.bench.controllers import check_policy, default_bank
 
     if a.out is None:
         raise ValueError("--out is required")
+    check_policy(a.policy, a.policy_server)  # before the bank lookup, whose miss would mislead
     a.method = a.method or "bare,core"
     methods = _csv(a.method)
     recovery = [m for m in methods if m not in ("bare", perturbation.BARE_AS_CORE)]
@@ -429,7 +433,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in PASSTHROUGH:  # these own their argument parsers
         return PASSTHROUGH[argv[0]](argparse.Namespace(), argv[1:])
     a = p.parse_args(argv)
-    return a.fn(a)
+    from corevla.policy.registry import PolicySpecError
+
+    try:
+        return a.fn(a)
+    except PolicySpecError as e:  # a --policy no loader accepts, in any command
+        raise SystemExit(f"corevla {a.cmd}: {e}") from None
 
 
 if __name__ == "__main__":

@@ -65,6 +65,7 @@ def test_recovery_methods_take_the_bank_beside_the_policy_or_stop_before_any_epi
     assert default_bank(str(STAND_IN / "model.safetensors")) == STAND_IN / "bank.npz"
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
+    (ckpt / "model.safetensors").write_bytes(b"")  # a checkpoint in form; nothing loads it before the bank check
     assert default_bank(str(ckpt)) is None  # a checkpoint folder without a bank
     with pytest.raises(ManifestError, match="need a detection bank and none ships beside policy"):
         evaluate(str(ckpt), [EvalCell("pick", None)], 1, 0, tmp_path / "out", method="bare,core", workers=1)

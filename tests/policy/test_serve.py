@@ -281,7 +281,7 @@ def test_event_loop_not_blocked_by_inference(toy):
 
 
 def test_main_rejects_unknown_policy(capsys):
-    with pytest.raises(ValueError, match="unknown policy 'no-such-policy'.*lerobot-tiny/pi0"):
+    with pytest.raises(SystemExit, match="corevla serve: unknown policy 'no-such-policy'.*lerobot-tiny/pi0"):
         main(["--policy", "no-such-policy", "--port", "0"])
 
 

@@ -154,6 +154,17 @@ def parse_method(method: str) -> MethodSpec:
     return spec
 
 
+def check_policy(policy: str, policy_server: str | None = None) -> None:
+    """Refuse, before any worker starts, a policy that no episode could build: ``expert`` and
+    a run whose every query goes to ``policy_server`` need nothing here; any other name must
+    resolve in the policy registry (no weights are loaded). Raises ``PolicySpecError``."""
+    if policy == "expert" or policy_server:
+        return
+    from corevla.policy.registry import resolve_policy
+
+    resolve_policy(policy)
+
+
 def make_controller(policy, method: str = "bare", bank: str | None = None) -> Controller:
     """``expert``, any name/path the policy registry loads (e.g. ``minivla``, or a policy
     server's ``ws://HOST:PORT``), or a Policy object (e.g. a ``RemotePolicy``), run bare or

@@ -86,12 +86,15 @@ def evaluate(
     only_methods: list[str] | None = None,
 ) -> list[dict]:
     """Run the manifest (given, or built from the cells) into ``out``; records in manifest order."""
+    from corevla.bench.controllers import check_policy
     from corevla.bench.runner import RunError, make_pool, run_lock, run_manifest, say, validity_pass
 
     out = Path(out)
     if manifest is None:
         methods = _methods(method)
         _check_methods(policy, methods, will_run=not manifest_only)
+        if not manifest_only:
+            check_policy(policy, policy_server)
         if bank is None and not manifest_only and any(m != "bare" for m in methods):
             bank = _bank_beside(policy, methods)
     pool = make_pool(backend, workers, address, policy_server)

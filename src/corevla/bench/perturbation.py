@@ -278,6 +278,7 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
     ``policy`` only names the records and keys the phase table."""
     from tqdm import tqdm
 
+    from corevla.bench.controllers import check_policy
     from corevla.bench.runner import make_pool
     from corevla.bench.store import ResultStore
 
@@ -285,6 +286,7 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
         raise ValueError(f"methods must start with bare, whose episode decides validity (got {methods})")
     for t in tasks:
         P.parse_task(t)
+    check_policy(policy, policy_server)
     phases = P.load_phases(policy)
     for t in tasks:  # fail now, not in a worker, when a phase is missing
         P.make_perturb_spec(seed_start, t, timings[0], phases)

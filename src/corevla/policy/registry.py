@@ -22,6 +22,7 @@ either at the bottom of this file (``_BUILTIN``) or from the policy's own packag
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import json
@@ -35,6 +36,10 @@ LEROBOT_FAMILIES = ("pi0", "pi05", "smolvla", "groot", "xvla")
 SERVER_SCHEMES = ("ws://", "wss://")  # a policy served by `corevla serve` (corevla.policy.remote)
 
 _REGISTRY: dict[str, str | Callable[..., Policy]] = {}
+
+
+class PolicySpecError(ValueError):
+    """A policy name or path that no loader accepts (see the module docstring for the forms)."""
 
 
 def register_policy(name: str, factory: str | Callable[..., Policy], *, overwrite: bool = False) -> None:
@@ -83,40 +88,53 @@ def _lerobot_family(folder: Path) -> str | None:
     return kind if kind in LEROBOT_FAMILIES else None
 
 
-def load_policy(name_or_path: str, **options) -> Policy:
-    """Build the policy named by ``name_or_path`` (see module docstring); options go to its factory."""
+def resolve_policy(name_or_path: str) -> Callable[..., Policy]:
+    """The factory :func:`load_policy` calls for ``name_or_path``, found without loading any
+    weights (a ``module:factory`` spec is imported), so that a command can refuse a policy it
+    cannot build before it starts any work. Raises :class:`PolicySpecError` (a ValueError)
+    that says which forms were tried."""
     if name_or_path.startswith(SERVER_SCHEMES):
         from corevla.policy.remote import RemotePolicy
 
-        return RemotePolicy(name_or_path, **options)
+        return functools.partial(RemotePolicy, name_or_path)
     if name_or_path in _REGISTRY:
         factory = _REGISTRY[name_or_path]
-        if isinstance(factory, str):
-            factory = _resolve(factory)
-        return factory(**options)
+        return _resolve(factory) if isinstance(factory, str) else factory
     path = Path(name_or_path)
     if (path.is_dir() and (path / "model.safetensors").is_file() and not (path / "config.json").is_file()) or (
         path.is_file() and path.suffix == ".safetensors"
     ):  # a minivla checkpoint (corevla train --out): its loader checks the format metadata
         from corevla.policy.minivla.weights import load_policy as load_minivla
 
-        return load_minivla(path, **options)
+        return functools.partial(load_minivla, path)
     if path.is_dir():
-        family = _lerobot_family(path)
-        if family is not None:
-            from corevla.policy.lerobot import LeRobotPolicy
-
-            return LeRobotPolicy.from_pretrained(path, **options)
-        raise ValueError(
-            f"folder {path} is not a LeRobot checkpoint of a supported family {LEROBOT_FAMILIES} "
-            "(its config.json lacks a matching 'type')"
+        if _lerobot_family(path) is not None:
+            return functools.partial(_load_lerobot, path)
+        raise PolicySpecError(
+            f"folder {path} is neither a minivla checkpoint (model.safetensors without config.json) nor a "
+            f"LeRobot checkpoint of a supported family {LEROBOT_FAMILIES} (config.json with a matching 'type')"
         )
     if ":" in name_or_path and not path.exists():
-        return _resolve(name_or_path)(**options)
-    raise ValueError(
+        try:
+            return _resolve(name_or_path)
+        except (ImportError, AttributeError, FileNotFoundError, ValueError) as e:
+            raise PolicySpecError(f"policy factory {name_or_path!r} cannot be loaded: {e}") from e
+    raise PolicySpecError(
         f"unknown policy {name_or_path!r}: not a registered name {registered_policies()}, "
-        "not 'module:factory' or 'file.py:factory', and not a LeRobot checkpoint folder"
+        "not 'module:factory' or 'file.py:factory', not a minivla or LeRobot checkpoint folder, "
+        "and not a policy server's ws:// address"
     )
+
+
+def _load_lerobot(path: Path, **options) -> Policy:
+    from corevla.policy.lerobot import LeRobotPolicy  # imports torch and lerobot only when used
+
+    return LeRobotPolicy.from_pretrained(path, **options)
+
+
+def load_policy(name_or_path: str, **options) -> Policy:
+    """Build the policy named by ``name_or_path`` (see module docstring); options go to its factory."""
+    return resolve_policy(name_or_path)(**options)
 
 
 # Built-in names. The bundled MiniVLA registers here once it exists, as

@@ -544,9 +544,12 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     if args.api_key is None and args.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("serving on %s without an API key: anyone who reaches the port can drive the policy", args.host)
-    from corevla.policy.registry import load_policy
+    from corevla.policy.registry import PolicySpecError, load_policy
 
-    policy = load_policy(args.policy, **dict(args.option))
+    try:
+        policy = load_policy(args.policy, **dict(args.option))
+    except PolicySpecError as e:
+        raise SystemExit(f"corevla serve: {e}") from None
     limits = ServeLimits(
         max_frame_bytes=int(args.max_frame_mb * 2**20),
         max_array_bytes=int(args.max_array_mb * 2**20),

@@ -1,0 +1,32 @@
+"""A ``--policy`` no loader accepts is refused by every command before any work starts:
+one clear line naming the forms tried, and nothing written to the output folder."""
+
+from __future__ import annotations
+
+import pytest
+
+from corevla.cli import main
+from corevla.policy.registry import PolicySpecError, resolve_policy
+
+
+@pytest.mark.parametrize("cmd", [
+    ["eval", "--skills", "pick", "--episodes", "1"],
+    ["eval", "--method", "bare,core", "--pairs", "pick-push", "--timings", "mid", "--episodes", "1"],
+    ["perturb", "run", "--method", "bare,core", "--tasks", "pick+displace", "--episodes", "1"],
+    ["calibrate", "--episodes-per-task", "2"],
+])
+def test_unknown_policy_is_refused_before_any_output(cmd, tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match=rf"corevla {cmd[0]}.*unknown policy 'no-such-policy'.*minivla"):
+        main([*cmd, "--policy", "no-such-policy", "--out", str(out)])
+    assert not out.exists()
+
+
+def test_resolve_policy_names_each_failure_and_loads_nothing(tmp_path):
+    with pytest.raises(PolicySpecError, match="cannot be loaded: No module named 'no_such_module'"):
+        resolve_policy("no_such_module:factory")
+    with pytest.raises(PolicySpecError, match="neither a minivla checkpoint"):
+        resolve_policy(str(tmp_path))  # an empty folder
+    (tmp_path / "model.safetensors").write_bytes(b"not weights")  # resolves: the loader checks the bytes later
+    assert callable(resolve_policy(str(tmp_path)))
+    assert callable(resolve_policy("ws://127.0.0.1:1"))  # connects only when called
