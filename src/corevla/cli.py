@@ -12,6 +12,17 @@ def _csv(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
 
 
+def _positive(s: str) -> int:
+    """An integer option that must be >= 1 (episodes, workers, image size, seed scan)."""
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want a whole number >= 1, got {s!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"want a whole number >= 1, got {n}")
+    return n
+
+
 def _query_range(s: str) -> tuple[int, int]:
     """``--takeover-queries``: "N" (1..N) or "LO-HI", 1 <= LO <= HI."""
     try:
@@ -212,7 +223,14 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
 
 def cmd_demo(a: argparse.Namespace) -> int:
     from corevla.bench.demo import run_demo
+    from corevla.envs.langswitch.pairs import TIMINGS, parse_pair
 
+    try:
+        parse_pair(a.pair)
+    except ValueError as e:
+        raise SystemExit(f"corevla demo: {e}") from None
+    if a.timing not in TIMINGS:
+        raise SystemExit(f"corevla demo: unknown timing {a.timing!r}; valid timings: {', '.join(TIMINGS)}")
     path = run_demo(Path(a.out), pair=a.pair, timing=a.timing, seed=a.seed, policy=a.policy, bank=a.bank,
                     policy_server=a.policy_server)
     print(f"demo report written to {path} (video: {path.parent / 'side_by_side.mp4'})")
@@ -285,10 +303,10 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--pairs", default=None, help="'all' or comma list like pick-push,stack-stack")
     e.add_argument("--timings", default="shallow,mid,deep")
     e.add_argument("--no-switch", action="store_true", help="with --pairs, also run the No-Switch skills")
-    e.add_argument("--episodes", type=int, default=20, help="valid episodes per cell")
+    e.add_argument("--episodes", type=_positive, default=20, help="valid episodes per cell")
     e.add_argument("--seed-start", type=int, default=0)
-    e.add_argument("--camera-size", type=int, default=128)
-    e.add_argument("--seed-scan", type=int, default=400, help="seeds scanned per cell from --seed-start (paper: band 0..400)")
+    e.add_argument("--camera-size", type=_positive, default=128)
+    e.add_argument("--seed-scan", type=_positive, default=400, help="seeds scanned per cell from --seed-start (paper: band 0..400)")
     e.add_argument("--out", required=True)
     e.add_argument("--manifest", default=None, help="run this manifest.jsonl instead of building one from the cell options")
     e.add_argument("--manifest-only", action="store_true", help="build OUT/manifest.jsonl (with its validity pass) and stop")
@@ -296,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="reference: decide invalid seeds by running each episode's prefix up to the switch tick with "
                         "--validity-ref (default: the bare policy); static: only checks that need no simulator")
     e.add_argument("--validity-ref", default=None, help="policy of the validity pass (default: --policy; e.g. expert)")
-    e.add_argument("--workers", type=int, default=1, help="worker processes / Ray actors (torch threads = 1 each)")
+    e.add_argument("--workers", type=_positive, default=1, help="worker processes / Ray actors (torch threads = 1 each)")
     e.add_argument("--backend", choices=["local", "ray"], default="local")
     e.add_argument("--address", default=None, help="Ray cluster address (default: start one on this machine)")
     e.add_argument("--policy-server", default=None,
@@ -330,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
 
     m = sub.add_parser("mincomp", help="measure minimum completion times M_A of a policy")
     m.add_argument("--policy", default="expert")
-    m.add_argument("--episodes", type=int, default=20)
+    m.add_argument("--episodes", type=_positive, default=20)
     m.add_argument("--seed-start", type=int, default=1000)
     m.add_argument("--skills", default="pick,push,pull,place,stack")
     m.add_argument("--from-run", default=None,
@@ -356,12 +374,12 @@ def main(argv: list[str] | None = None) -> int:
                          "collision (all five skills); default: run pick+displace,place+displace,pick+drop,place+drop, "
                          "demo pick+displace")
     pt.add_argument("--timings", default=None, help="comma list; default: run shallow,mid,deep, demo mid")
-    pt.add_argument("--episodes", type=int, default=20, help="run: valid seeds per cell; phases: clean rollouts per skill")
+    pt.add_argument("--episodes", type=_positive, default=20, help="run: valid seeds per cell; phases: clean rollouts per skill")
     pt.add_argument("--skills", default="pick,place,stack", help="phases: skills to measure")
     pt.add_argument("--seed-start", type=int, default=None,
                     help="default: 0 for run and demo (its episode's seed), 2000 for phases (as mincomp)")
-    pt.add_argument("--seed-scan", type=int, default=400)
-    pt.add_argument("--workers", type=int, default=1)
+    pt.add_argument("--seed-scan", type=_positive, default=400)
+    pt.add_argument("--workers", type=_positive, default=1)
     pt.add_argument("--bank", default=None)
     pt.add_argument("--policy-server", default=None,
                     help="run: ws://host:port of a `corevla serve`; every method queries it, --policy names the records")
@@ -382,12 +400,12 @@ def main(argv: list[str] | None = None) -> int:
 
     r = sub.add_parser("data", help="record scripted-expert demonstrations (LeRobot v3 dataset)")
     r.add_argument("bench", choices=["langswitch"])
-    r.add_argument("--episodes-per-skill", type=int, required=True)
+    r.add_argument("--episodes-per-skill", type=_positive, required=True)
     r.add_argument("--out", required=True)
     r.add_argument("--skills", default="pick,push,pull,place,stack")
-    r.add_argument("--workers", type=int, default=1)
+    r.add_argument("--workers", type=_positive, default=1)
     r.add_argument("--seed-start", type=int, default=100_000)
-    r.add_argument("--camera-size", type=int, default=128)
+    r.add_argument("--camera-size", type=_positive, default=128)
     r.add_argument("--object-masks", action="store_true",
                    help="also record the instructed objects' per-frame masks and write DIR/object_masks.npz for "
                         "`corevla train --object-masks` (on a finished clean dataset recorded without them: from "
@@ -417,10 +435,10 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--bench", default="langswitch")
     c.add_argument("--policy", required=True,
                    help="a registered name, a checkpoint, module:factory, or ws://HOST:PORT of `corevla serve`")
-    c.add_argument("--episodes-per-task", type=int, default=50)
+    c.add_argument("--episodes-per-task", type=_positive, default=50)
     c.add_argument("--skills", default="pick,push,pull,place,stack")
     c.add_argument("--out", required=True)
-    c.add_argument("--workers", type=int, default=1, help="rollout processes (the bank does not depend on it)")
+    c.add_argument("--workers", type=_positive, default=1, help="rollout processes (the bank does not depend on it)")
     c.add_argument("--max-tries-per-task", type=int, default=None, metavar="N",
                    help="roll out at most N seeds per task (default: all of seeds 0-500); a task with fewer "
                         "successes than --episodes-per-task is fitted on what it got, with a warning")

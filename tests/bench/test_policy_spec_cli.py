@@ -30,3 +30,25 @@ def test_resolve_policy_names_each_failure_and_loads_nothing(tmp_path):
     (tmp_path / "model.safetensors").write_bytes(b"not weights")  # resolves: the loader checks the bytes later
     assert callable(resolve_policy(str(tmp_path)))
     assert callable(resolve_policy("ws://127.0.0.1:1"))  # connects only when called
+
+
+@pytest.mark.parametrize("cmd, expected", [
+    (["eval", "--skills", "pick", "--camera-size", "0"], "argument --camera-size: want a whole number >= 1, got 0"),
+    (["eval", "--skills", "pick", "--episodes", "x"], "argument --episodes: want a whole number >= 1, got 'x'"),
+    (["perturb", "run", "--workers", "0"], "argument --workers: want a whole number >= 1, got 0"),
+])
+def test_counts_and_sizes_below_one_are_refused_by_the_parser(cmd, expected, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main([*cmd, "--out", str(tmp_path / "out")])
+    assert expected in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("flag, value, expected", [
+    ("--pair", "pick-nope", "corevla demo: unknown pair 'pick-nope'; valid pairs: pick-pick"),
+    ("--timing", "late", "corevla demo: unknown timing 'late'; valid timings: shallow, mid, deep"),
+])
+def test_demo_refuses_an_unknown_pair_or_timing(flag, value, expected, tmp_path):
+    with pytest.raises(SystemExit, match=expected):
+        main(["demo", flag, value, "--out", str(tmp_path / "demo")])
+    assert not (tmp_path / "demo").exists()

@@ -131,3 +131,19 @@ def test_calibrate_through_a_policy_server_gives_the_in_process_bank(tmp_path):
     assert sorted(a.files) == sorted(b.files) and "t0__cov" in a.files
     for k in a.files:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_a_bank_for_another_policy_stops_the_run_with_the_mismatch_named(tmp_path):
+    """Every episode's controller refuses the bank; the run's error names the first cause
+    (not only errors.log), and nothing enters the store."""
+    from corevla.bench.evaluate import EvalCell, evaluate
+    from corevla.bench.runner import RunError
+    from corevla.policy.minivla.weights import STAND_IN
+
+    with pytest.raises(RunError, match=r"The first: .*BankMismatchError: calibration bank does not match: "
+                                       r"policy 'minivla@untrained' != bank policy 'minivla@"):
+        evaluate("minivla-untrained", [EvalCell("pick", None)], 1, 0, tmp_path / "out", method="core",
+                 validity="static", bank=STAND_IN / "bank.npz", progress=False, camera_size=64)
+    store = tmp_path / "out" / "episodes.jsonl"
+    assert not store.exists() or not store.read_text().strip()
+    assert "BankMismatchError" in (tmp_path / "out" / "errors.log").read_text()

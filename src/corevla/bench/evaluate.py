@@ -137,7 +137,8 @@ def evaluate(
             if summary.errors:
                 raise RunError(
                     f"{len(summary.errors)} episode(s) raised and are not in the store (see {out / 'errors.log'}); "
-                    "rerun the same command to retry them"
+                    "rerun the same command to retry them. The first: "
+                    + summary.errors[0].strip().splitlines()[-1]
                 )
             return summary.records
     finally:
