@@ -127,11 +127,16 @@ def _write_outputs(out: Path, spec, core_ctl, bare: dict, core: dict, f_bare, f_
 
 def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path | None, note: str = "",
           headline: str | None = None) -> Path:
-    def row(k):
-        return f"<tr><td>{k}</td><td>{html.escape(str(bare.get(k)))}</td><td>{html.escape(str(core.get(k)))}</td></tr>"
+    def cell(v):
+        if v is None:  # a bare episode has no recovery fields
+            return "&ndash;"
+        return ("yes" if v else "no") if isinstance(v, bool) else html.escape(str(v))
+
+    def row(k, label):
+        return f"<tr><td>{label}</td><td>{cell(bare.get(k))}</td><td>{cell(core.get(k))}</td></tr>"
 
     recs = "".join(
-        f"<li>trigger at step {r['trigger_step']} (s_t={r['trigger_score']:.1f}); anchor step {r['anchor_step']} "
+        f"<li>trigger at control step {r['trigger_step']} (s_t={r['trigger_score']:.1f}); anchor step {r['anchor_step']} "
         f"({r['anchor_kind']}); imagined {r['rollout_ticks']} ticks, stop: {html.escape(r['rollout_stop'])}; "
         f"displaced {r['displaced']}, restored {r['restore']}; planning {r['planning_s']:.2f} s, "
         f"{r['physical_steps']} physical steps</li>"
@@ -143,11 +148,12 @@ def _html(out: Path, spec, bare: dict, core: dict, strips: list[str], plot: Path
 table{{border-collapse:collapse}} td,th{{border:1px solid #ccc;padding:3px 8px}}</style></head><body>
 <h1>CoRe demo: {html.escape(spec.task)} ({html.escape(str(spec.timing))}), seed {spec.seed}</h1>
 <p>{headline or f"Instruction <b>{html.escape(spec.old.text)}</b> switches to <b>{html.escape(spec.new.text)}</b> at "
-     f"policy step {spec.switch_tick}. Same frozen policy and seeds on both sides; left bare, right wrapped by CoRe."}</p>
+     f"control step {spec.switch_tick}. Same frozen policy and seeds on both sides; left bare, right wrapped by CoRe."}</p>
 {f"<p><i>{html.escape(note)}</i></p>" if note else ""}
 <video src="side_by_side.mp4" controls loop muted autoplay></video>
-<table><tr><th></th><th>bare</th><th>CoRe</th></tr>{row("success")}{row("steps")}{row("n_recoveries")}
-{row("n_restored")}{row("planning_s")}{row("physical_s")}</table>
+<table><tr><th></th><th>bare</th><th>CoRe</th></tr>{row("success", "success")}{row("steps", "control steps")}
+{row("n_recoveries", "recoveries")}{row("n_restored", "objects restored")}{row("planning_s", "planning s")}
+{row("physical_s", "physical s")}</table>
 <h2>Recoveries</h2><ul>{recs or "<li>none</li>"}</ul>
 <h2>Detection score</h2>{'<img src="scores.png" alt="scores">' if plot else "<p>no queries</p>"}
 <h2>Imagined continuations (first column: the real anchor frame)</h2>{imgs or "<p>none saved</p>"}
