@@ -167,6 +167,10 @@ def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
         assert (tmp_path / f).stat().st_size > 0, f
     assert (tmp_path / "success.csv").read_text().splitlines()[2] == "pick+drop,core,100 (2),100.0"
     assert store_contents(list(reversed(recs))) == (["bare", "core"], ["pick+drop"], ["mid"])
+    mixed = [dict(method=m, task="pick+drop", timing="mid") for m in
+             ("core+tcp", "episode-reset", "bare-k8", "core", "core-no-subset+tcp", "bare", "core-no-subset")]
+    assert store_contents(mixed)[0] == ["bare", "bare-k8", "core", "core+tcp", "core-no-subset",
+                                        "core-no-subset+tcp", "episode-reset"]  # the paper's order, not the store's
     # `corevla perturb report` writes the same from a store, running nothing
     from corevla.bench.store import seal
     from corevla.cli import main

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from corevla.bench.episode import finish_record
-from corevla.bench.tables import Table
+from corevla.bench.tables import Table, split_method
 from corevla.config import CoReConfig
 from corevla.envs.langswitch import perturb as P
 from corevla.envs.langswitch.env import GRIPPER_OPEN
@@ -41,6 +41,7 @@ from corevla.envs.langswitch.pairs import make_spec
 # the bare policy queried as CoRe queries it (K samples, the first executed): its episode is
 # CoRe's up to CoRe's first trigger, so bare-k8 vs core isolates what the recovery adds
 BARE_AS_CORE = "bare-k8"
+_LEGEND_IN = 1.6  # inches right of the timing panels for their shared legend
 INJECTION_STREAM = 0x9E27  # the injection's own generator: default_rng([seed, INJECTION_STREAM])
 
 
@@ -369,7 +370,7 @@ def plot_timing(recs: list[dict], methods: list[str], tasks: list[str], timings:
 
     plt = _plt()
     fams = [f for f in P.FAMILIES if any(P.parse_task(t)[1] == f for t in tasks)]
-    fig, axes = plt.subplots(1, len(fams), figsize=(4.2 * len(fams), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(fams), figsize=(4.2 * len(fams) + _LEGEND_IN, 3.4), squeeze=False)
     for ax, fam in zip(axes[0], fams):
         mine = [t for t in tasks if P.parse_task(t)[1] == fam]
         cells = {(t, tm): paired_success(recs, methods, t, tm) for t in mine for tm in timings}
@@ -383,8 +384,10 @@ def plot_timing(recs: list[dict], methods: list[str], tasks: list[str], timings:
         ax.set_ylim(0, 100)
         ax.set_ylabel("success (%)")
         ax.grid(alpha=0.3)
-    axes[0][0].legend()
-    fig.tight_layout()
+    right = 1 - _LEGEND_IN / fig.get_figwidth()  # the legend right of the panels, where it hides no line
+    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="center left", bbox_to_anchor=(right, 0.5), fontsize=8,
+               frameon=False)
+    fig.tight_layout(rect=(0, 0, right, 1))
     fig.savefig(path, dpi=110, metadata=_PNG_META)
     plt.close(fig)
     return str(path)
@@ -502,10 +505,18 @@ def table_markdown(recs: list[dict], methods: list[str], tasks: list[str], timin
 
 
 def store_contents(recs: list[dict]) -> tuple[list[str], list[str], list[str]]:
-    """The methods (bare, bare-k8, then the others in order of appearance), tasks and timings
-    of a store."""
-    methods = list(dict.fromkeys(r["method"] for r in recs))
-    methods = sorted(methods, key=lambda m: (m != "bare", m != BARE_AS_CORE))
+    """The methods, tasks and timings of a store. Methods: bare, bare-k8, then the recovery
+    variants in the paper's order (core, core-no-subset, anchor-rollback, episode-reset),
+    each before its suffixed forms (``core+tcp``...), ties in order of appearance."""
+    from corevla.core import VARIANTS
+
+    def rank(m: str) -> tuple[int, int]:
+        if m in ("bare", BARE_AS_CORE):
+            return (m != "bare", 0)
+        base, flags = split_method(m)
+        return (2 + (VARIANTS.index(base) if base in VARIANTS else len(VARIANTS)), len(flags))
+
+    methods = sorted(dict.fromkeys(r["method"] for r in recs), key=rank)
     tasks = list(dict.fromkeys(r["task"] for r in recs))
     timings = [tm for tm in P.TIMINGS if any(r["timing"] == tm for r in recs)]
     return methods, tasks, timings
