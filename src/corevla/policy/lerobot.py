@@ -15,8 +15,8 @@ What the adapter adds to a LeRobot ``PreTrainedPolicy``:
 - the suffix latent (paper, Sec. "Online Suffix OOD Detection": the action expert's last
   hidden state before motor decoding): a forward pre-hook on the module that produces the
   actions (``action_out_proj``; ``action_decoder`` for GR00T and X-VLA) keeps its input at
-  every Euler step; the latent is that input at the final step, over the last H tokens,
-  mean-pooled over the chunk -> [K, D].
+  every Euler step (:class:`~corevla.policy.latent_hook.SuffixLatentHook`); the latent is that
+  input at the final step, over the last H tokens, mean-pooled over the chunk -> [K, D].
 
 ``make_tiny_<family>()`` builds each family offline with random weights from tiny local
 configs (no hub): lerobot's own modeling code, only the widths and depths shrunk, with a
@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from corevla.policy.latent_hook import SuffixLatentHook
 from corevla.policy.rng import generator_state, set_generator_state
 from corevla.policy.protocol import PolicyMetadata, check_output
 from corevla.types import Observation, PolicyOutput
@@ -127,14 +128,8 @@ class LeRobotPolicy:
         state_dim = int(cfg.input_features[adapter.state_key].shape[0])
         image_size = tuple(adapter.image_size or next(iter(self.feature_hw.values())))
 
-        self._latent_inputs: list[torch.Tensor] = []
-        out_name = _OUTPUT_MODULE[self.family]
-        found = [(n, m) for n, m in self.policy.named_modules() if n == out_name or n.endswith("." + out_name)]
-        if len(found) != 1:
-            raise RuntimeError(f"expected one module named {out_name!r} in the {self.family} policy, found "
-                               f"{[n for n, _ in found]}")
-        self.output_module_name = found[0][0]
-        found[0][1].register_forward_pre_hook(self._keep_latent)
+        self._latent = SuffixLatentHook(self.policy, _OUTPUT_MODULE[self.family])
+        self.output_module_name = self._latent.name
         self._chunk = _chunk_size(cfg)
         self._rng = torch.Generator().manual_seed(adapter.seed)
 
@@ -155,9 +150,6 @@ class LeRobotPolicy:
             executed_steps=max(1, min(n, horizon - 1)) if horizon > 1 else 1, image_keys=tuple(cameras),
             image_size=image_size, state_dim=state_dim, latent_dim=latent.shape[1], delta_actions=adapter.delta_actions,
         )
-
-    def _keep_latent(self, module, args):
-        self._latent_inputs.append(args[0].detach())
 
     def _batch(self, obs: Observation, prompt: str) -> dict:
         batch = {}
@@ -189,7 +181,7 @@ class LeRobotPolicy:
         # repeat the raw observation K times, then preprocess: some pipelines (GR00T) flatten
         # vision patches across the batch, so a preprocessed batch cannot simply be tiled
         batch = self.pre(self._repeat(self._batch(obs, prompt), samples))
-        self._latent_inputs.clear()
+        self._latent.clear()
         self.policy.reset()
         if self.family in _NOISE_KW_FAMILIES:
             cfg = self.policy.config
@@ -202,10 +194,7 @@ class LeRobotPolicy:
             if mode.draws == 0:
                 raise RuntimeError(f"{self.family} drew no noise through torch.randn; cannot control its sampling")
         actions = self.post(actions)
-        if not self._latent_inputs:
-            raise RuntimeError(f"the pre-hook on {self.output_module_name} never fired")
-        h = self._latent_inputs[-1].float()
-        latent = h[:, -self._chunk:].mean(dim=1)  # the action tokens of the final Euler step
+        latent = self._latent.pooled(self._chunk, steps="last")  # the action tokens of the final Euler step
         return (actions.float().cpu().numpy().astype(np.float32),
                 latent.cpu().numpy().astype(np.float32))
 
