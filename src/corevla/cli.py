@@ -12,6 +12,17 @@ def _csv(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
 
 
+def _skills(s: str | None) -> list[str]:
+    """``--skills``: a comma list of LangSwitch skills, each checked before any work starts."""
+    from corevla.envs.langswitch.instructions import SKILLS
+
+    skills = [] if s is None else _csv(s)
+    for k in skills:
+        if k not in SKILLS:
+            raise SystemExit(f"unknown skill {k!r}; valid skills: {', '.join(SKILLS)}")
+    return skills
+
+
 def _positive(s: str) -> int:
     """An integer option that must be >= 1 (episodes, workers, image size, seed scan)."""
     try:
@@ -55,10 +66,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     if a.bench != "langswitch":
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
     cells: list[EvalCell] = []
-    skills = [] if a.skills is None else _csv(a.skills)
+    skills = _skills(a.skills)
     for s in skills:
-        if s not in SKILLS:
-            raise SystemExit(f"unknown skill {s!r}; valid skills: {', '.join(SKILLS)}")
         if not a.pairs:
             cells.append(EvalCell(s, None))
     if a.pairs:
@@ -137,9 +146,9 @@ def cmd_mincomp(a: argparse.Namespace) -> int:
     from corevla.bench.mincomp import from_run, measure_min_completion
 
     if a.from_run:
-        table = from_run(Path(a.from_run), a.policy, a.episodes, _csv(a.skills), a.fallback)
+        table = from_run(Path(a.from_run), a.policy, a.episodes, _skills(a.skills), a.fallback)
     else:
-        table = measure_min_completion(a.policy, a.episodes, a.seed_start, _csv(a.skills), a.fallback)
+        table = measure_min_completion(a.policy, a.episodes, a.seed_start, _skills(a.skills), a.fallback)
     print(json.dumps(table, indent=2))
     return 0
 
@@ -201,7 +210,7 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
         return 0
     if a.what == "phases":
         worker_setup()  # the phases are measured as the eval workers run the policy
-        print(json.dumps(perturbation.measure_phases(a.policy, a.episodes, a.seed_start, _csv(a.skills)), indent=2))
+        print(json.dumps(perturbation.measure_phases(a.policy, a.episodes, a.seed_start, _skills(a.skills)), indent=2))
         return 0
     from corevla.bench.controllers import check_policy, default_bank
 
@@ -243,7 +252,7 @@ def cmd_data(a: argparse.Namespace) -> int:
     if a.bench != "langswitch":
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
     counts = record_dataset(
-        Path(a.out), a.episodes_per_skill, _csv(a.skills), workers=a.workers, seed_start=a.seed_start,
+        Path(a.out), a.episodes_per_skill, _skills(a.skills), workers=a.workers, seed_start=a.seed_start,
         camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries[1],
         object_masks=a.object_masks, takeover_min_query=a.takeover_queries[0],
         fork_every=a.fork_every, fork_length=a.fork_length, fork_sticky=a.fork_sticky,
@@ -266,7 +275,7 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
 
     if a.bench != "langswitch":
         raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
-    path = calibrate(a.policy, Path(a.out), a.episodes_per_task, _csv(a.skills), workers=a.workers,
+    path = calibrate(a.policy, Path(a.out), a.episodes_per_task, _skills(a.skills), workers=a.workers,
                      max_tries_per_task=a.max_tries_per_task)
     print(f"bank written to {path}")
     return 0

@@ -52,3 +52,17 @@ def test_demo_refuses_an_unknown_pair_or_timing(flag, value, expected, tmp_path)
     with pytest.raises(SystemExit, match=expected):
         main(["demo", flag, value, "--out", str(tmp_path / "demo")])
     assert not (tmp_path / "demo").exists()
+
+
+@pytest.mark.parametrize("cmd", [
+    ["eval", "--policy", "expert"],
+    ["calibrate", "--policy", "minivla"],
+    ["mincomp", "--policy", "expert"],
+    ["perturb", "phases", "--policy", "minivla"],
+    ["data", "langswitch", "--episodes-per-skill", "1"],
+])
+def test_an_unknown_skill_is_refused_before_any_rollout(cmd, tmp_path):
+    out = [] if cmd[0] == "mincomp" else ["--out", str(tmp_path / "out")]
+    with pytest.raises(SystemExit, match="unknown skill 'stak'; valid skills: pick, push, pull, place, stack"):
+        main([*cmd, "--skills", "pick,stak", *out])
+    assert not (tmp_path / "out").exists()
