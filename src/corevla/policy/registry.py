@@ -5,17 +5,20 @@
 0. a policy server's address, ``ws://HOST:PORT`` or ``wss://...`` (``corevla serve``, or any
    server speaking its protocol): a :class:`~corevla.policy.remote.RemotePolicy`, the options
    going to it (``api_key``, ``connect_timeout_s``);
-1. a registered name (``registered_policies()``), e.g. ``lerobot-tiny/pi0``;
-2. ``package.module:factory`` or ``path/to/file.py:factory``: the callable is called with
-   the options and must return a Policy;
-3. a minivla checkpoint (``corevla train --out`` folder or its ``model.safetensors``);
-4. a LeRobot checkpoint folder (``config.json`` whose ``type`` is pi0, pi05, smolvla,
-   groot or xvla, plus ``model.safetensors``), wrapped by :mod:`corevla.policy.lerobot`.
+1. a registered name (``registered_policies()``), e.g. ``minivla`` or ``lerobot-tiny/pi0``;
+2. a minivla checkpoint (``corevla train --out`` folder or its ``model.safetensors``);
+3. a LeRobot checkpoint folder (``config.json`` whose ``type`` is pi0, pi05, smolvla,
+   groot or xvla, plus ``model.safetensors``), wrapped by :mod:`corevla.policy.lerobot`;
+4. ``package.module:factory`` or ``path/to/file.py:factory`` (when no such path exists): the
+   callable is called with the options and must return a Policy (``examples/own_policy.py``).
+
+:func:`resolve_policy` finds the factory without calling it, so that commands refuse a
+name no form accepts before they start any work (:class:`PolicySpecError`).
 
 Factories are registered as ``"module:attr"`` strings and imported only when used, so this
-module imports neither torch nor lerobot. To add a policy (e.g. the bundled MiniVLA):
+module imports neither torch nor lerobot. To add a policy under a name of its own:
 
-    register_policy("minivla", "corevla.policy.minivla.loader:load_policy")
+    register_policy("my-vla", "my_package.policies:make")
 
 either at the bottom of this file (``_BUILTIN``) or from the policy's own package.
 """
@@ -137,8 +140,7 @@ def load_policy(name_or_path: str, **options) -> Policy:
     return resolve_policy(name_or_path)(**options)
 
 
-# Built-in names. The bundled MiniVLA registers here once it exists, as
-#   "minivla": "corevla.policy.minivla:load_policy",
+# Built-in names, imported only when loaded.
 _BUILTIN: dict[str, str] = {
     f"lerobot-tiny/{family}": f"corevla.policy.lerobot:make_tiny_{family}" for family in LEROBOT_FAMILIES
 }
