@@ -76,6 +76,8 @@ def test_no_switch_table_has_skills_and_mean(synthetic_runs):
     assert t.header[1:] == ["pi0", "pi0 + CoRe", "pi0 + CoRe w/o Sub", "pi0 + Episode Reset", "pi05", "pi05 + CoRe"]
     vals = [float(r[1].split()[0]) for r in t.rows[:5]]
     assert t.rows[5][1] == f"{np.mean(vals):.1f}"
+    switch_only = [r for r in _records(synthetic_runs) if r.get("timing")]
+    assert no_switch_table(switch_only).rows == []  # no empty skill rows: the page prints "(no episodes)"
 
 
 def _ep(method, task, timing, success, **kw):

@@ -232,7 +232,7 @@ def no_switch_table(records: list[dict]) -> Table:
     pms = _policy_methods([r for r in records if r.get("timing") is None and r["task"] in SKILLS])
     head = ["Skill"] + [row_label(p, m) for p, m in pms]
     rows, cols = [], defaultdict(list)
-    for s in NO_SWITCH_ORDER:
+    for s in NO_SWITCH_ORDER if pms else ():  # no No-Switch episodes: no rows, the page says so
         row = [s]
         for pm in pms:
             recs = c.get((*pm, s, None), [])
@@ -241,7 +241,8 @@ def no_switch_table(records: list[dict]) -> Table:
                 cols[pm].append(r)
             row.append(f"{_fmt(r)} ({len(recs)})" if r is not None else DASH)
         rows.append(row)
-    rows.append(["Mean"] + [_fmt(float(np.mean(cols[pm])) if cols[pm] else None) for pm in pms])
+    if pms:
+        rows.append(["Mean"] + [_fmt(float(np.mean(cols[pm])) if cols[pm] else None) for pm in pms])
     return Table("No-Switch per-skill success rate (%)", head, rows,
                  ["Episode counts in parentheses. Mean: over the skills present."])  # fmt: skip
 
