@@ -20,9 +20,12 @@ s_t (reason "oracle").
 
 Physical perturbations (the instruction unchanged): a trigger recovers only when the episode
 has a clean reference rollout (:meth:`CoReController.set_clean_reference`, as the paper's
-LIBERO protocol has); the anchor then uses Eq. 4's second case in task space (TCP deviation
-from the clean rollout, delta of ``anchor_delta_tcp`` metres). Without one, as in LangSwitch's
-No-Switch episodes, a trigger with no instruction change is counted as a false trigger.
+LIBERO protocol has); the anchor then uses Eq. 4's second case: by default as written, in
+joint space (the configuration's deviation from the clean rollout, delta ``anchor_delta_q``
+rad), or with ``anchor_space="tcp"`` in task space as the paper does on LIBERO (TCP
+deviation, delta ``anchor_delta_tcp`` m; ``--method core+tcp``). Without a reference, as in
+LangSwitch's No-Switch episodes, a trigger with no instruction change is counted as a false
+trigger.
 """
 
 from __future__ import annotations
