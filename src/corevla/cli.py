@@ -145,6 +145,9 @@ def cmd_compare(a: argparse.Namespace) -> int:
 def cmd_mincomp(a: argparse.Namespace) -> int:
     from corevla.bench.mincomp import from_run, measure_min_completion
 
+    if a.from_run and not (Path(a.from_run) / "episodes.jsonl").is_file():
+        raise SystemExit(f"corevla mincomp: {a.from_run} has no episodes.jsonl: --from-run takes a folder written "
+                         "by `corevla eval --out DIR`")
     if a.from_run:
         table = from_run(Path(a.from_run), a.policy, a.episodes, _skills(a.skills), a.fallback)
     else:
@@ -240,8 +243,11 @@ def cmd_demo(a: argparse.Namespace) -> int:
         raise SystemExit(f"corevla demo: {e}") from None
     if a.timing not in TIMINGS:
         raise SystemExit(f"corevla demo: unknown timing {a.timing!r}; valid timings: {', '.join(TIMINGS)}")
-    path = run_demo(Path(a.out), pair=a.pair, timing=a.timing, seed=a.seed, policy=a.policy, bank=a.bank,
-                    policy_server=a.policy_server)
+    try:
+        path = run_demo(Path(a.out), pair=a.pair, timing=a.timing, seed=a.seed, policy=a.policy, bank=a.bank,
+                        policy_server=a.policy_server)
+    except FileNotFoundError as e:  # no bundled weights, or no bank file
+        raise SystemExit(f"corevla demo: {e}") from None
     print(f"demo report written to {path} (video: {path.parent / 'side_by_side.mp4'})")
     return 0
 

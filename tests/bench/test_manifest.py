@@ -143,8 +143,12 @@ def test_cli_manifest_static_is_deterministic(tmp_path):
 def test_bank_enters_the_recovery_lines_only(tmp_path):
     from corevla.bench.runner import _check_bank
 
+    import shutil
+
+    from corevla.policy.minivla.weights import STAND_IN
+
     bank = tmp_path / "bank.npz"
-    bank.write_bytes(b"not really a bank, but bytes to hash")
+    shutil.copyfile(STAND_IN / "bank.npz", bank)
     plain = _static(methods=("bare", "core"))
     with_bank = _static(methods=("bare", "core"), bank=bank)
     for a, b in zip(plain.episodes, with_bank.episodes):
@@ -162,3 +166,7 @@ def test_bank_enters_the_recovery_lines_only(tmp_path):
         _check_bank(with_bank.episodes, other)
     with pytest.raises(ManifestError, match="without a detection bank"):
         _check_bank(plain.episodes, bank)
+    fake = tmp_path / "fake.npz"  # bytes whose hash the lines want, but no bank: refused before any worker
+    fake.write_bytes(b"not really a bank, but bytes to hash")
+    with pytest.raises(ManifestError, match="fake.npz is not a readable .npz calibration bank"):
+        _check_bank(_static(methods=("bare", "core"), bank=fake).episodes, fake)

@@ -66,3 +66,22 @@ def test_an_unknown_skill_is_refused_before_any_rollout(cmd, tmp_path):
     with pytest.raises(SystemExit, match="unknown skill 'stak'; valid skills: pick, push, pull, place, stack"):
         main([*cmd, "--skills", "pick,stak", *out])
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("cmd", [
+    ["eval", "--method", "core", "--skills", "pick", "--episodes", "1"],
+    ["perturb", "run", "--method", "bare,core", "--tasks", "pick+displace", "--episodes", "1"],
+])
+def test_a_file_that_is_no_bank_is_refused_before_any_episode(cmd, tmp_path):
+    from corevla.policy.minivla.weights import STAND_IN
+
+    bad = tmp_path / "bad.npz"
+    bad.write_text("not a bank")
+    with pytest.raises(SystemExit, match=rf"corevla {cmd[0]}.*{bad} is not a readable .npz calibration bank"):
+        main([*cmd, "--policy", str(STAND_IN), "--bank", str(bad), "--out", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists()
+
+
+def test_mincomp_from_a_folder_that_is_no_run_is_refused(tmp_path):
+    with pytest.raises(SystemExit, match="has no episodes.jsonl: --from-run takes a folder written by"):
+        main(["mincomp", "--policy", "expert", "--from-run", str(tmp_path)])

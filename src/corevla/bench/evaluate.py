@@ -97,6 +97,11 @@ def evaluate(
             check_policy(policy, policy_server)
         if bank is None and not manifest_only and any(m != "bare" for m in methods):
             bank = _bank_beside(policy, methods)
+        if bank is not None and not manifest_only:
+            from corevla.bench.manifest import ManifestError
+            from corevla.bench.runner import readable_bank
+
+            readable_bank(bank, ManifestError)  # before the validity pass, not in every worker
     pool = make_pool(backend, workers, address, policy_server)
     try:
         with run_lock(out):

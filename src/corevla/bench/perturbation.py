@@ -280,7 +280,7 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
     from tqdm import tqdm
 
     from corevla.bench.controllers import check_policy
-    from corevla.bench.runner import make_pool
+    from corevla.bench.runner import make_pool, readable_bank
     from corevla.bench.store import ResultStore
 
     if not methods or methods[0] != "bare":
@@ -288,6 +288,8 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
     for t in tasks:
         P.parse_task(t)
     check_policy(policy, policy_server)
+    if bank is not None:
+        readable_bank(bank)
     phases = P.load_phases(policy)
     for t in tasks:  # fail now, not in a worker, when a phase is missing
         P.make_perturb_spec(seed_start, t, timings[0], phases)

@@ -603,6 +603,18 @@ def _check_bank(episodes: list[ManifestEpisode], bank: str | Path | None) -> Non
     have = file_digest(bank)
     if wanted != {have}:
         raise ManifestError(f"detection bank {bank} has hash {have}, the manifest lines want {sorted(map(str, wanted))}")
+    readable_bank(bank, ManifestError)
+
+
+def readable_bank(bank: str | Path, error=ValueError) -> None:
+    """Load the bank once here, before any worker does, so that a file that is no bank
+    stops the run with one message (raised as ``error``) instead of failing every episode."""
+    from corevla.detect.bank import Bank
+
+    try:
+        Bank.load(bank)
+    except (ValueError, OSError, KeyError) as e:
+        raise error(str(e)) from None
 
 
 @dataclass
