@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from corevla.bench.manifest import SEED_BAND, Cell, Manifest, build_manifest
+from corevla.bench.manifest import SEED_BAND, Cell, Manifest, ManifestError, build_manifest
 from corevla.bench.store import append_record, read_records  # noqa: F401  (moved there; kept importable here)
 from corevla.bench.tables import summary_markdown
 
@@ -87,7 +87,7 @@ def evaluate(
 ) -> list[dict]:
     """Run the manifest (given, or built from the cells) into ``out``; records in manifest order."""
     from corevla.bench.controllers import check_policy
-    from corevla.bench.runner import RunError, make_pool, run_lock, run_manifest, say, validity_pass
+    from corevla.bench.runner import RunError, make_pool, readable_bank, run_lock, run_manifest, say, validity_pass
 
     out = Path(out)
     if manifest is None:
@@ -98,9 +98,6 @@ def evaluate(
         if bank is None and not manifest_only and any(m != "bare" for m in methods):
             bank = _bank_beside(policy, methods)
         if bank is not None and not manifest_only:
-            from corevla.bench.manifest import ManifestError
-            from corevla.bench.runner import readable_bank
-
             readable_bank(bank, ManifestError)  # before the validity pass, not in every worker
     pool = make_pool(backend, workers, address, policy_server)
     try:
