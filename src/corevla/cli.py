@@ -12,6 +12,15 @@ def _csv(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("corevla")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
 def _skills(s: str | None) -> list[str]:
     """``--skills``: a comma list of LangSwitch skills, each checked before any work starts."""
     from corevla.envs.langswitch.instructions import SKILLS
@@ -307,6 +316,7 @@ def main(argv: list[str] | None = None) -> int:
 
     pin_cpu_isa()  # before any torch operation: episodes repeat on every x86-64 CPU
     p = argparse.ArgumentParser(prog="corevla", description=__doc__)
+    p.add_argument("--version", action="version", version=f"corevla {_version()}")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     e = sub.add_parser("eval", help="evaluate a policy on LangSwitch")

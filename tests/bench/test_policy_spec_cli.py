@@ -85,3 +85,11 @@ def test_a_file_that_is_no_bank_is_refused_before_any_episode(cmd, tmp_path):
 def test_mincomp_from_a_folder_that_is_no_run_is_refused(tmp_path):
     with pytest.raises(SystemExit, match="has no episodes.jsonl: --from-run takes a folder written by"):
         main(["mincomp", "--policy", "expert", "--from-run", str(tmp_path)])
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    from importlib.metadata import version
+
+    assert capsys.readouterr().out.strip() == f"corevla {version('corevla')}"  # pyproject.toml's version
