@@ -1,0 +1,66 @@
+"""When CoRe's first trigger fired, against how the episode ended: is a cell's loss detection
+delay, no detection at all, or the recovery itself?
+
+    .venv/bin/python tools/trigger_timing.py results/core_s33_pairs_s44 --tasks pick-pick,place-place
+
+Per task, from a CoRe eval store: the episodes with no trigger (by outcome), and the
+control step of the first recovery's trigger for the successes and the failures (min,
+median, max). Since the episode cap counts policy steps (docs/core.md), a recovery that
+starts late leaves the policy little of its 600 steps after the handoff.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+
+from corevla.bench.store import ResultStore
+
+
+def timing_rows(records: list[dict], tasks: list[str]) -> list[dict]:
+    """One row per task: counts by (outcome, recovered) and the first trigger's step range."""
+    rows = []
+    for task in tasks:
+        mine = [r for r in records if r["task"] == task and r.get("valid", True)]
+        if not mine:
+            raise SystemExit(f"no valid episodes of {task!r} in the store")
+        row = {"task": task, "episodes": len(mine)}
+        for outcome in (True, False):
+            name = "success" if outcome else "failure"
+            rec = [r["recoveries"][0]["trigger_step"] for r in mine if r["success"] == outcome and r.get("recoveries")]
+            row[f"{name}_untriggered"] = sum(1 for r in mine if r["success"] == outcome and not r.get("recoveries"))
+            row[f"{name}_recovered"] = len(rec)
+            row[f"{name}_trigger_steps"] = (min(rec), statistics.median(rec), max(rec)) if rec else None
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    def span(t):
+        return "-" if t is None else f"{t[0]} / {t[1]:g} / {t[2]}"
+
+    lines = ["| task | episodes | successes: no trigger | with a recovery | its trigger step (min / median / max) "
+             "| failures: no trigger | with a recovery | its trigger step (min / median / max) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['task']} | {r['episodes']} | {r['success_untriggered']} | {r['success_recovered']} | "
+                     f"{span(r['success_trigger_steps'])} | {r['failure_untriggered']} | {r['failure_recovered']} | "
+                     f"{span(r['failure_trigger_steps'])} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("store", help="a `corevla eval --method core` folder (episodes.jsonl)")
+    ap.add_argument("--tasks", required=True, help="comma list of tasks (pairs), e.g. pick-pick,place-place")
+    a = ap.parse_args(argv)
+    path = Path(a.store) / "episodes.jsonl"
+    if not path.is_file():
+        raise SystemExit(f"{path} does not exist: pass a folder written by `corevla eval --out DIR`")
+    recs = [r for r in ResultStore(path).records() if r["method"] != "bare"]
+    print(markdown(timing_rows(recs, [t.strip() for t in a.tasks.split(",") if t.strip()])))
+
+
+if __name__ == "__main__":
+    main()
