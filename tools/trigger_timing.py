@@ -1,7 +1,8 @@
 """When CoRe's first trigger fired, against how the episode ended: is a cell's loss detection
 delay, no detection at all, or the recovery itself?
 
-    .venv/bin/python tools/trigger_timing.py results/core_s33_pairs_s44 --tasks pick-pick,place-place
+    .venv/bin/python tools/trigger_timing.py results/core_s33_pairs_s44 --tasks pick-pick,place-place \
+        [--figure docs/img/trigger_timing.png]
 
 Per task, from a CoRe eval store: the episodes with no trigger (by outcome), and the
 control step of the first recovery's trigger for the successes and the failures (min,
@@ -14,6 +15,8 @@ from __future__ import annotations
 import argparse
 import statistics
 from pathlib import Path
+
+import numpy as np
 
 from corevla.bench.store import ResultStore
 
@@ -50,16 +53,51 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def figure(records: list[dict], tasks: list[str], path: Path) -> Path:
+    """One panel per task: each episode's first trigger step, successes above and failures
+    below, episodes with no trigger right of the episode cap (dotted)."""
+    from corevla.bench.plots import _PNG_META, _plt
+    from corevla.envs.langswitch.pairs import CAP, CAP_STACK_STACK
+
+    plt = _plt()
+    fig, axes = plt.subplots(len(tasks), 1, figsize=(7.5, 1.5 + 1.2 * len(tasks)), squeeze=False)
+    for ax, task in zip(axes[:, 0], tasks):
+        cap = CAP_STACK_STACK if task == "stack-stack" else CAP
+        none_x = 1.1 * cap
+        mine = [r for r in records if r["task"] == task and r.get("valid", True)]
+        for outcome, y, colour in ((True, 1, "tab:green"), (False, 0, "tab:red")):
+            steps = [r["recoveries"][0]["trigger_step"] if r.get("recoveries") else none_x
+                     for r in mine if r["success"] == outcome]
+            jitter = 0.25 * ((np.arange(len(steps)) % 7) / 6 - 0.5)  # a fixed spread, no random draw
+            ax.scatter(steps, y + jitter, s=14, color=colour, alpha=0.8)
+        ax.axvline(cap, color="grey", lw=0.8, ls=":")
+        ax.set_xlim(0, 1.18 * cap)
+        ax.set_xticks(list(range(0, cap + 1, cap // 6)) + [none_x],
+                      [str(x) for x in range(0, cap + 1, cap // 6)] + ["none"])
+        ax.set_yticks([0, 1], ["failure", "success"])
+        ax.set_ylim(-0.5, 1.5)
+        ax.set_title(f"{task}: control step of the first trigger (dotted: the {cap}-step cap)", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, metadata=_PNG_META)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("store", help="a `corevla eval --method core` folder (episodes.jsonl)")
     ap.add_argument("--tasks", required=True, help="comma list of tasks (pairs), e.g. pick-pick,place-place")
+    ap.add_argument("--figure", default=None, help="also write the trigger steps as a PNG here")
     a = ap.parse_args(argv)
     path = Path(a.store) / "episodes.jsonl"
     if not path.is_file():
         raise SystemExit(f"{path} does not exist: pass a folder written by `corevla eval --out DIR`")
     recs = [r for r in ResultStore(path).records() if r["method"] != "bare"]
-    print(markdown(timing_rows(recs, [t.strip() for t in a.tasks.split(",") if t.strip()])))
+    tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
+    print(markdown(timing_rows(recs, tasks)))
+    if a.figure:
+        print(f"figure: {figure(recs, tasks, Path(a.figure))}")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,13 @@ def test_rows_split_outcomes_by_trigger(load_tool):
         t.timing_rows(recs, ["stack-stack"])
 
 
+def test_figure_is_written_and_repeats_byte_for_byte(load_tool, tmp_path):
+    t = load_tool("trigger_timing")
+    recs = [_rec("pick-pick", True, 100), _rec("pick-pick", False, 550), _rec("pick-pick", False)]
+    a, b = t.figure(recs, ["pick-pick"], tmp_path / "a.png"), t.figure(recs, ["pick-pick"], tmp_path / "b.png")
+    assert a.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and a.read_bytes() == b.read_bytes()
+
+
 def test_the_committed_store_separates_early_and_late_triggers(load_tool):
     """Session 50's reading of the At a glance CoRe store: on pick→pick every recovery that
     fired by step 473 succeeded and every later one failed."""
