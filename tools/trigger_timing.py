@@ -16,8 +16,7 @@ import argparse
 import statistics
 from pathlib import Path
 
-import numpy as np
-
+from corevla.bench.plots import first_trigger_step
 from corevla.bench.store import ResultStore
 
 
@@ -31,7 +30,7 @@ def timing_rows(records: list[dict], tasks: list[str]) -> list[dict]:
         row = {"task": task, "episodes": len(mine)}
         for outcome in (True, False):
             name = "success" if outcome else "failure"
-            rec = [r["recoveries"][0]["trigger_step"] for r in mine if r["success"] == outcome and r.get("recoveries")]
+            rec = [first_trigger_step(r) for r in mine if r["success"] == outcome and r.get("recoveries")]
             row[f"{name}_untriggered"] = sum(1 for r in mine if r["success"] == outcome and not r.get("recoveries"))
             row[f"{name}_recovered"] = len(rec)
             row[f"{name}_trigger_steps"] = (min(rec), statistics.median(rec), max(rec)) if rec else None
@@ -54,34 +53,10 @@ def markdown(rows: list[dict]) -> str:
 
 
 def figure(records: list[dict], tasks: list[str], path: Path) -> Path:
-    """One panel per task: each episode's first trigger step, successes above and failures
-    below, episodes with no trigger right of the episode cap (dotted)."""
-    from corevla.bench.plots import _PNG_META, _plt
-    from corevla.envs.langswitch.pairs import CAP, CAP_STACK_STACK
+    """The steps as a PNG (``corevla report`` draws the same figure, ``trigger_timing.png``)."""
+    from corevla.bench.plots import trigger_timing_figure  # matplotlib only when a figure is asked for
 
-    plt = _plt()
-    fig, axes = plt.subplots(len(tasks), 1, figsize=(7.5, 1.5 + 1.2 * len(tasks)), squeeze=False)
-    for ax, task in zip(axes[:, 0], tasks):
-        cap = CAP_STACK_STACK if task == "stack-stack" else CAP
-        none_x = 1.1 * cap
-        mine = [r for r in records if r["task"] == task and r.get("valid", True)]
-        for outcome, y, colour in ((True, 1, "tab:green"), (False, 0, "tab:red")):
-            steps = [r["recoveries"][0]["trigger_step"] if r.get("recoveries") else none_x
-                     for r in mine if r["success"] == outcome]
-            jitter = 0.25 * ((np.arange(len(steps)) % 7) / 6 - 0.5)  # a fixed spread, no random draw
-            ax.scatter(steps, y + jitter, s=14, color=colour, alpha=0.8)
-        ax.axvline(cap, color="grey", lw=0.8, ls=":")
-        ax.set_xlim(0, 1.18 * cap)
-        ax.set_xticks(list(range(0, cap + 1, cap // 6)) + [none_x],
-                      [str(x) for x in range(0, cap + 1, cap // 6)] + ["none"])
-        ax.set_yticks([0, 1], ["failure", "success"])
-        ax.set_ylim(-0.5, 1.5)
-        ax.set_title(f"{task}: control step of the first trigger (dotted: the {cap}-step cap)", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, metadata=_PNG_META)
-    plt.close(fig)
-    return path
+    return trigger_timing_figure(records, tasks, path)
 
 
 def main(argv=None) -> None:

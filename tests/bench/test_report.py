@@ -36,7 +36,7 @@ def test_report_writes_every_table_and_figure(synthetic_report):
         assert (out / f"{stem}.md").read_text().startswith("## ")
         rows = list(csv.reader(io.StringIO((out / f"{stem}.csv").read_text())))
         assert len(rows) >= 2 and all(len(r) == len(rows[0]) for r in rows)
-    for fig in ("timing", "restoration_by_family", "planning_vs_physical"):
+    for fig in ("timing", "restoration_by_family", "planning_vs_physical", "trigger_timing"):
         data = (out / f"{fig}.png").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
     page = (out / "index.html").read_text()
@@ -172,9 +172,10 @@ def test_bare_only_run_renders_dashes_and_skips_figures_without_data(tmp_path):
     run = write_synthetic_run(tmp_path / "bare", "pi0", ["bare"], 2, seed=3)
     out = write_report([run])
     assert (out / "timing.png").exists()
-    assert not (out / "restoration_by_family.png").exists() and not (out / "planning_vs_physical.png").exists()
+    for fig in ("restoration_by_family", "planning_vs_physical", "trigger_timing"):
+        assert not (out / f"{fig}.png").exists(), fig
     page = (out / "index.html").read_text()
-    assert page.count("no data in the records yet") == 2
+    assert page.count("no data in the records yet") == 3
     abl = (out / "ablation.csv").read_text().splitlines()
     assert abl[1].split(",")[3:5] == ["–", "–"]
 

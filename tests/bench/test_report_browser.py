@@ -42,7 +42,7 @@ def test_report_page_in_headless_chromium(synthetic_report, tmp_path):
     assert c["tables"] == 7 and all(n >= 1 for n in c["rows"]), c["rows"]  # report.write_report's tables
     assert c["main_cell"] == "pi0"
     srcs = {src: ok for src, ok, _ in c["images"]}
-    assert set(srcs) == {"timing.png", "restoration_by_family.png", "planning_vs_physical.png"}
+    assert set(srcs) == {"timing.png", "restoration_by_family.png", "planning_vs_physical.png", "trigger_timing.png"}
     assert all(srcs.values()), c["images"]
     assert c["images_visible"]
     assert len(c["videos"]) == 3

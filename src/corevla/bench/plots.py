@@ -5,7 +5,9 @@
 * restoration by family: #Restored per episode per switch family and method (the bottom
   of the paper's mechanism ablation figure);
 * planning vs physical time per recovery: median with a 90th-percentile whisker (the
-  paper's "virtual probing versus physical execution" figure).
+  paper's "virtual probing versus physical execution" figure);
+* trigger timing: each switch episode's first trigger step against its outcome, one panel
+  per pair, the episode cap dotted (is a cell lost to late detection, none, or the recovery?).
 
 Each function returns the path written, or None when the records hold no data for it.
 """
@@ -17,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from corevla.bench.tables import ablation_stats, method_label, recovery_times, row_label, timing_series
-from corevla.envs.langswitch.pairs import FAMILIES, TIMINGS
+from corevla.envs.langswitch.pairs import CAP, CAP_STACK_STACK, FAMILIES, PAIRS, TIMINGS
 
 _PNG_META = {"Software": None}  # no matplotlib version in the file: same records -> same bytes
 
@@ -110,3 +112,53 @@ def plot_planning_vs_physical(records: list[dict], path: Path) -> Path | None:
     fig.savefig(path, dpi=110, metadata=_PNG_META)
     plt.close(fig)
     return Path(path)
+
+
+def first_trigger_step(r: dict) -> int | None:
+    """The control step of the trigger that started an episode's first recovery (None: no
+    recovery): the record's ``first_trigger_step``, else its first recovery's own field."""
+    if not r.get("recoveries"):
+        return None
+    return r.get("first_trigger_step", r["recoveries"][0].get("trigger_step"))
+
+
+def trigger_timing_figure(records: list[dict], tasks: list[str], path: Path, title: str | None = None) -> Path:
+    """One panel per task: each valid episode's first trigger step (``recoveries[0]``),
+    successes above and failures below, episodes with no trigger right of the cap (dotted)."""
+    plt = _plt()
+    fig, axes = plt.subplots(len(tasks), 1, figsize=(7.5, 1.5 + 1.2 * len(tasks)), squeeze=False)
+    for ax, task in zip(axes[:, 0], tasks):
+        cap = CAP_STACK_STACK if task == "stack-stack" else CAP
+        none_x = 1.1 * cap
+        mine = [r for r in records if r["task"] == task and r.get("valid", True)]
+        for outcome, y, colour in ((True, 1, "tab:green"), (False, 0, "tab:red")):
+            steps = [first_trigger_step(r) or none_x for r in mine if r["success"] == outcome]
+            jitter = 0.25 * ((np.arange(len(steps)) % 7) / 6 - 0.5)  # a fixed spread, no random draw
+            ax.scatter(steps, y + jitter, s=14, color=colour, alpha=0.8)
+        ax.axvline(cap, color="grey", lw=0.8, ls=":")
+        ax.set_xlim(0, 1.18 * cap)
+        ticks = list(range(0, cap + 1, cap // 6))
+        ax.set_xticks(ticks + [none_x], [str(x) for x in ticks] + ["none"])
+        ax.set_yticks([0, 1], ["failure", "success"])
+        ax.set_ylim(-0.5, 1.5)
+        ax.set_title(f"{task}: control step of the first trigger (dotted: the {cap}-step cap)", fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, metadata=_PNG_META)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_trigger_timing(records: list[dict], path: Path) -> Path | None:
+    """:func:`trigger_timing_figure` of the first recovery method's switch episodes, every
+    pair it ran (the report's figure)."""
+    rec = [r for r in records if r.get("timing") and r.get("valid", True) and r["method"] != "bare"
+           and "recoveries" in r]
+    if not rec:
+        return None
+    pm = next(iter(dict.fromkeys((r["policy"], r["method"]) for r in rec)))
+    mine = [r for r in rec if (r["policy"], r["method"]) == pm]
+    tasks = [p.name for p in PAIRS if any(r["task"] == p.name for r in mine)]
+    return trigger_timing_figure(mine, tasks, path, title=row_label(*pm))

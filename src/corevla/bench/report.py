@@ -146,6 +146,8 @@ def write_report(dirs: list[Path], out: Path | None = None, title: str = "LangSw
         "timing": ("Success per injection timing (mean over pairs), bare vs recovery methods", plots.plot_timing),
         "restoration_by_family": ("#Restored per episode by switch family", plots.plot_restoration_by_family),
         "planning_vs_physical": ("Planning vs physical time per recovery", plots.plot_planning_vs_physical),
+        "trigger_timing": ("First trigger step against outcome, per pair, of the first recovery method "
+                           "(right of the dotted cap: no trigger)", plots.plot_trigger_timing),
     }
     made = {}
     for stem, (caption, fn) in figures.items():
