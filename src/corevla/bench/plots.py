@@ -123,7 +123,7 @@ def first_trigger_step(r: dict) -> int | None:
 
 
 def trigger_timing_figure(records: list[dict], tasks: list[str], path: Path, title: str | None = None) -> Path:
-    """One panel per task: each valid episode's first trigger step (``recoveries[0]``),
+    """One panel per task: each valid episode's first trigger step (:func:`first_trigger_step`),
     successes above and failures below, episodes with no trigger right of the cap (dotted)."""
     plt = _plt()
     fig, axes = plt.subplots(len(tasks), 1, figsize=(7.5, 1.5 + 1.2 * len(tasks)), squeeze=False)
@@ -132,7 +132,7 @@ def trigger_timing_figure(records: list[dict], tasks: list[str], path: Path, tit
         none_x = 1.1 * cap
         mine = [r for r in records if r["task"] == task and r.get("valid", True)]
         for outcome, y, colour in ((True, 1, "tab:green"), (False, 0, "tab:red")):
-            steps = [first_trigger_step(r) or none_x for r in mine if r["success"] == outcome]
+            steps = [none_x if (t := first_trigger_step(r)) is None else t for r in mine if r["success"] == outcome]
             jitter = 0.25 * ((np.arange(len(steps)) % 7) / 6 - 0.5)  # a fixed spread, no random draw
             ax.scatter(steps, y + jitter, s=14, color=colour, alpha=0.8)
         ax.axvline(cap, color="grey", lw=0.8, ls=":")
