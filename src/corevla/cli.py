@@ -154,11 +154,11 @@ def cmd_compare(a: argparse.Namespace) -> int:
 def cmd_mincomp(a: argparse.Namespace) -> int:
     from corevla.bench.mincomp import from_run, measure_min_completion
 
-    if a.from_run and not (Path(a.from_run) / "episodes.jsonl").is_file():
-        raise SystemExit(f"corevla mincomp: {a.from_run} has no episodes.jsonl: --from-run takes a folder written "
-                         "by `corevla eval --out DIR`")
     if a.from_run:
-        table = from_run(Path(a.from_run), a.policy, a.episodes, _skills(a.skills), a.fallback)
+        try:
+            table = from_run(Path(a.from_run), a.policy, a.episodes, _skills(a.skills), a.fallback)
+        except FileNotFoundError as e:  # report.load_runs: the folder is no eval run
+            raise SystemExit(f"corevla mincomp: {e}") from None
     else:
         table = measure_min_completion(a.policy, a.episodes, a.seed_start, _skills(a.skills), a.fallback)
     print(json.dumps(table, indent=2))

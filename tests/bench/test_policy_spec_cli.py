@@ -83,7 +83,7 @@ def test_a_file_that_is_no_bank_is_refused_before_any_episode(cmd, tmp_path):
 
 
 def test_mincomp_from_a_folder_that_is_no_run_is_refused(tmp_path):
-    with pytest.raises(SystemExit, match="has no episodes.jsonl: --from-run takes a folder written by"):
+    with pytest.raises(SystemExit, match="corevla mincomp: .* has no episodes.jsonl: pass folders written by"):
         main(["mincomp", "--policy", "expert", "--from-run", str(tmp_path)])
 
 
