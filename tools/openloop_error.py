@@ -74,7 +74,7 @@ def main(argv=None) -> None:
             role = {v.idx(ins.color): "T", v.idx(ins.base[0]): "A", v.idx(ins.base[1]): "B"}
         else:
             role = {v.idx(ins.color): "C"}
-        acts, queries, held_at, ok = [], [], [], False
+        acts, queries, ok = [], [], False
         grasps = 0
         held = None
         for step in range(spec.cap):

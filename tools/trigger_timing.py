@@ -17,7 +17,7 @@ import statistics
 from pathlib import Path
 
 from corevla.bench.plots import first_trigger_step
-from corevla.bench.store import ResultStore
+from corevla.bench.report import load_runs
 
 
 def timing_rows(records: list[dict], tasks: list[str]) -> list[dict]:
@@ -65,10 +65,11 @@ def main(argv=None) -> None:
     ap.add_argument("--tasks", required=True, help="comma list of tasks (pairs), e.g. pick-pick,place-place")
     ap.add_argument("--figure", default=None, help="also write the trigger steps as a PNG here")
     a = ap.parse_args(argv)
-    path = Path(a.store) / "episodes.jsonl"
-    if not path.is_file():
-        raise SystemExit(f"{path} does not exist: pass a folder written by `corevla eval --out DIR`")
-    recs = [r for r in ResultStore(path).records() if r["method"] != "bare"]
+    try:
+        runs = load_runs([Path(a.store)])[0]  # the store's checked records, as `corevla report` reads them
+    except FileNotFoundError as e:
+        raise SystemExit(str(e)) from None
+    recs = [r for r, _ in runs if r["method"] != "bare"]
     tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
     print(markdown(timing_rows(recs, tasks)))
     if a.figure:

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from corevla.config import CoReConfig
+
 
 def _csv(s: str) -> list[str]:
     return [x.strip() for x in s.split(",") if x.strip()]
@@ -21,6 +23,11 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+class UsageError(ValueError):
+    """An option's value that no command can run with; :func:`main` prints it as one line,
+    ``corevla CMD: ...``, before any work starts."""
+
+
 def _skills(s: str | None) -> list[str]:
     """``--skills``: a comma list of LangSwitch skills, each checked before any work starts."""
     from corevla.envs.langswitch.instructions import SKILLS
@@ -28,8 +35,35 @@ def _skills(s: str | None) -> list[str]:
     skills = [] if s is None else _csv(s)
     for k in skills:
         if k not in SKILLS:
-            raise SystemExit(f"unknown skill {k!r}; valid skills: {', '.join(SKILLS)}")
+            raise UsageError(f"unknown skill {k!r}; valid skills: {', '.join(SKILLS)}")
     return skills
+
+
+def _timings(s: str) -> list[str]:
+    """``--timings``: a comma list of shallow, mid and deep."""
+    from corevla.envs.langswitch.pairs import TIMINGS
+
+    timings = _csv(s)
+    for t in timings:
+        if t not in TIMINGS:
+            raise UsageError(f"unknown timing {t!r}; valid timings: {', '.join(TIMINGS)}")
+    return timings
+
+
+def _pair(p: str) -> str:
+    """One switch pair's name (``old-new``), checked against LangSwitch's nine."""
+    from corevla.envs.langswitch.pairs import parse_pair
+
+    try:
+        parse_pair(p)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return p
+
+
+def _bench(name: str) -> None:
+    if name != "langswitch":
+        raise UsageError(f"unknown bench {name!r}; available: langswitch")
 
 
 def _positive(s: str) -> int:
@@ -68,35 +102,27 @@ def cmd_eval(a: argparse.Namespace) -> int:
 def _cmd_eval(a: argparse.Namespace) -> int:
     from corevla.bench.evaluate import EvalCell, evaluate
     from corevla.envs.langswitch.instructions import SKILLS
-    from corevla.envs.langswitch.pairs import PAIR_BY_NAME, TIMINGS, parse_pair
+    from corevla.envs.langswitch.pairs import PAIR_BY_NAME
 
     if a.manifest:
         return _eval_manifest(a)
-    if a.bench != "langswitch":
-        raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
+    _bench(a.bench)
     cells: list[EvalCell] = []
     skills = _skills(a.skills)
     for s in skills:
         if not a.pairs:
             cells.append(EvalCell(s, None))
     if a.pairs:
-        pairs = list(PAIR_BY_NAME) if a.pairs == "all" else _csv(a.pairs)
-        timings = _csv(a.timings)
-        for t in timings:
-            if t not in TIMINGS:
-                raise SystemExit(f"unknown timing {t!r}; valid timings: {', '.join(TIMINGS)}")
+        pairs = list(PAIR_BY_NAME) if a.pairs == "all" else [_pair(p) for p in _csv(a.pairs)]
+        timings = _timings(a.timings)
         for p in pairs:
-            try:
-                parse_pair(p)
-            except ValueError as e:
-                raise SystemExit(str(e)) from None
             if skills and p.split("-")[0] not in skills:
                 continue
             cells += [EvalCell(p, t) for t in timings]
         if a.no_switch:
             cells = [EvalCell(s, None) for s in (skills or SKILLS)] + cells
     if not cells:
-        raise SystemExit("nothing to evaluate: give --skills and/or --pairs")
+        raise UsageError("nothing to evaluate: give --skills and/or --pairs")
     evaluate(
         a.policy, cells, a.episodes, a.seed_start, Path(a.out), method=a.method, camera_size=a.camera_size,
         max_seed_scan=a.seed_scan, workers=a.workers, backend=a.backend, address=a.address, validity=a.validity,
@@ -142,7 +168,7 @@ def cmd_compare(a: argparse.Namespace) -> int:
     try:
         c = compare_runs(Path(a.a), Path(a.b))
     except (CompareError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"corevla compare: {e}", file=sys.stderr)
         return 2
     print(c.table().markdown())
     if a.out:
@@ -154,13 +180,13 @@ def cmd_compare(a: argparse.Namespace) -> int:
 def cmd_mincomp(a: argparse.Namespace) -> int:
     from corevla.bench.mincomp import from_run, measure_min_completion
 
-    if a.from_run:
-        try:
+    try:
+        if a.from_run:  # FileNotFoundError: report.load_runs, the folder is no eval run
             table = from_run(Path(a.from_run), a.policy, a.episodes, _skills(a.skills), a.fallback)
-        except FileNotFoundError as e:  # report.load_runs: the folder is no eval run
-            raise SystemExit(f"corevla mincomp: {e}") from None
-    else:
-        table = measure_min_completion(a.policy, a.episodes, a.seed_start, _skills(a.skills), a.fallback)
+        else:
+            table = measure_min_completion(a.policy, a.episodes, a.seed_start, _skills(a.skills), a.fallback)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:  # too few episodes, no success, no fallback M_A
+        raise SystemExit(f"corevla mincomp: {e}") from None
     print(json.dumps(table, indent=2))
     return 0
 
@@ -190,7 +216,7 @@ def _perturb_report(a: argparse.Namespace) -> int:
         raise ValueError(f"{path} holds no records yet")
     methods, tasks, timings = perturbation.store_contents(recs)
     methods = _csv(a.method) if a.method else methods
-    tasks, timings = _csv(a.tasks) if a.tasks else tasks, _csv(a.timings) if a.timings else timings
+    tasks, timings = _csv(a.tasks) if a.tasks else tasks, _timings(a.timings) if a.timings else timings
     if "bare" not in methods[:1]:
         raise ValueError(f"methods must start with bare, whose episode decides validity (got {methods})")
     page = perturbation.write_outputs(Path(a.out), recs, methods, tasks, timings)
@@ -211,12 +237,13 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
         a.seed_start = 2000 if a.what == "phases" else PERTURB_DEMO[2] if demo else 0
     a.tasks = a.tasks or (PERTURB_DEMO[0] if demo else "pick+displace,place+displace,pick+drop,place+drop")
     a.timings = a.timings or (PERTURB_DEMO[1] if demo else "shallow,mid,deep")
+    timings = _timings(a.timings)
 
     if demo:
         from corevla.bench.demo import run_perturb_demo
 
         task = _csv(a.tasks)[0]
-        path = run_perturb_demo(Path(a.out or "out/perturb_demo"), task=task, timing=_csv(a.timings)[0],
+        path = run_perturb_demo(Path(a.out or "out/perturb_demo"), task=task, timing=timings[0],
                                 seed=a.seed_start, policy=a.policy, bank=a.bank)
         print(f"perturbation demo written to {path} (video: {path.parent / 'side_by_side.mp4'})")
         return 0
@@ -231,11 +258,12 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
     check_policy(a.policy, a.policy_server)  # before the bank lookup, whose miss would mislead
     a.method = a.method or "bare,core"
     methods = _csv(a.method)
+    perturbation.check_methods(methods)  # before the bank lookup, whose miss would mislead
     recovery = [m for m in methods if m not in ("bare", perturbation.BARE_AS_CORE)]
     bank = a.bank or (default_bank(a.policy) if recovery else None)
     if bank is None and recovery:
         raise ValueError(f"{a.method} needs a detection bank: pass --bank or make one with `corevla calibrate`")
-    perturbation.run_perturbation(a.policy, methods, _csv(a.tasks), _csv(a.timings), a.episodes, Path(a.out),
+    perturbation.run_perturbation(a.policy, methods, _csv(a.tasks), timings, a.episodes, Path(a.out),
                                   workers=a.workers, bank=bank, seed_start=a.seed_start,
                                   seed_stop=a.seed_start + a.seed_scan, policy_server=a.policy_server)
     print((Path(a.out) / "table.md").read_text())
@@ -244,18 +272,14 @@ def _cmd_perturb(a: argparse.Namespace) -> int:
 
 def cmd_demo(a: argparse.Namespace) -> int:
     from corevla.bench.demo import run_demo
-    from corevla.envs.langswitch.pairs import TIMINGS, parse_pair
+    from corevla.envs.langswitch.pairs import MinCompletionMissing
 
-    try:
-        parse_pair(a.pair)
-    except ValueError as e:
-        raise SystemExit(f"corevla demo: {e}") from None
-    if a.timing not in TIMINGS:
-        raise SystemExit(f"corevla demo: unknown timing {a.timing!r}; valid timings: {', '.join(TIMINGS)}")
+    _pair(a.pair)
+    _timings(a.timing)
     try:
         path = run_demo(Path(a.out), pair=a.pair, timing=a.timing, seed=a.seed, policy=a.policy, bank=a.bank,
                         policy_server=a.policy_server)
-    except FileNotFoundError as e:  # no bundled weights, or no bank file
+    except (FileNotFoundError, MinCompletionMissing) as e:  # no bundled weights, no bank file, no M_A
         raise SystemExit(f"corevla demo: {e}") from None
     print(f"demo report written to {path} (video: {path.parent / 'side_by_side.mp4'})")
     return 0
@@ -264,8 +288,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
 def cmd_data(a: argparse.Namespace) -> int:
     from corevla.envs.langswitch.demos import record_dataset
 
-    if a.bench != "langswitch":
-        raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
+    _bench(a.bench)
     counts = record_dataset(
         Path(a.out), a.episodes_per_skill, _skills(a.skills), workers=a.workers, seed_start=a.seed_start,
         camera_size=a.camera_size, takeover_policy=a.takeover_policy, takeover_max_query=a.takeover_queries[1],
@@ -288,10 +311,12 @@ def cmd_data(a: argparse.Namespace) -> int:
 def cmd_calibrate(a: argparse.Namespace) -> int:
     from corevla.bench.calibrate import calibrate
 
-    if a.bench != "langswitch":
-        raise SystemExit(f"unknown bench {a.bench!r}; available: langswitch")
-    path = calibrate(a.policy, Path(a.out), a.episodes_per_task, _skills(a.skills), workers=a.workers,
-                     max_tries_per_task=a.max_tries_per_task)
+    _bench(a.bench)
+    try:
+        path = calibrate(a.policy, Path(a.out), a.episodes_per_task, _skills(a.skills), workers=a.workers,
+                         max_tries_per_task=a.max_tries_per_task)
+    except (ValueError, RuntimeError) as e:  # too few successes to fit (the rollouts are kept), a bad option
+        raise SystemExit(f"corevla calibrate: {e}") from None
     print(f"bank written to {path}")
     return 0
 
@@ -460,7 +485,8 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--bench", default="langswitch")
     c.add_argument("--policy", required=True,
                    help="a registered name, a checkpoint, module:factory, or ws://HOST:PORT of `corevla serve`")
-    c.add_argument("--episodes-per-task", type=_positive, default=50)
+    c.add_argument("--episodes-per-task", type=_positive, default=CoReConfig().bank_episodes_per_task,
+                   help="successful episodes per task (default: the paper's bank size, CoReConfig)")
     c.add_argument("--skills", default="pick,push,pull,place,stack")
     c.add_argument("--out", required=True)
     c.add_argument("--workers", type=_positive, default=1, help="rollout processes (the bank does not depend on it)")
@@ -480,7 +506,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return a.fn(a)
-    except PolicySpecError as e:  # a --policy no loader accepts, in any command
+    except (PolicySpecError, UsageError) as e:  # a --policy no loader accepts, a bad option value
         raise SystemExit(f"corevla {a.cmd}: {e}") from None
 
 

@@ -18,6 +18,9 @@ Variants for the paper's mechanism ablation (``variant``):
 query under the switched instruction (or after a physical perturbation) triggers, whatever
 s_t (reason "oracle").
 
+The loop reads the robot and scene only through an ``Embodiment`` (``embodiment.py``):
+LangSwitch's by default, another robot's through ``CoReController(embodiment=...)``.
+
 Physical perturbations (the instruction unchanged): a trigger recovers only when the episode
 has a clean reference rollout (:meth:`CoReController.set_clean_reference`, as the paper's
 LIBERO protocol has); the anchor then uses Eq. 4's second case: by default as written, in
@@ -31,6 +34,7 @@ trigger.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +43,7 @@ import torch
 from corevla.anchor import Anchor, find_anchor
 from corevla.config import CoReConfig
 from corevla.detect import Bank, Detector
+from corevla.embodiment import Embodiment, missing_members
 from corevla.imagine import Rollout, imagine
 from corevla.probe import SubsetChoice, displaced_set, forced_set, select_subset
 from corevla.realign import RealignResult, realign
@@ -103,7 +108,10 @@ class CoReController:
     """Algorithm A1 as an evaluation controller (see ``bench/controllers.py``)."""
 
     def __init__(self, policy, bank: Bank, config: CoReConfig | None = None, variant: str = "core",
-                 action_std: np.ndarray | None = None, threshold: str = "quantile", oracle: bool = False):
+                 action_std: np.ndarray | None = None, threshold: str = "quantile", oracle: bool = False,
+                 embodiment: Callable[[object], Embodiment] | None = None):
+        """``embodiment``: makes the :class:`Embodiment` of the env each episode starts on
+        (default: ``LangSwitchEmbodiment``)."""
         if variant not in VARIANTS:
             raise ValueError(f"unknown CoRe variant {variant!r}; valid: {', '.join(VARIANTS)}")
         self.policy, self.config, self.variant = policy, config or CoReConfig(), variant
@@ -122,15 +130,14 @@ class CoReController:
         self.sigma = np.asarray(std, dtype=np.float64)
         self.name = policy.metadata.name.split("@")[0]
         self.n_exec = policy.metadata.executed_steps
+        self._make_embodiment = embodiment
         self._env = None
         self.frames_dir = None  # Path: keep anchor, imagined and probe frames as PNGs there
 
     # ------------------------------------------------------------ episode
     def start(self, env, instruction, seed: int) -> None:
-        from corevla.envs.langswitch.embodiment import LangSwitchEmbodiment
-
         if self._env is not env:
-            self._env, self.emb = env, LangSwitchEmbodiment(env)
+            self._env, self.emb = env, self._embodiment_of(env)
         self.seed = seed
         self.prompt = instruction.text
         self.switched_from: str | None = None  # l of the episode's switch; later recoveries chain on it
@@ -147,14 +154,26 @@ class CoReController:
         self.synth = None
         self.labels = None
         self.step = 0
-        self.initial_scene = env.scene_state()
-        self.initial_q = np.concatenate([self.initial_scene.qpos[:6], [env.gripper_opening()]])
+        self.initial_scene = self.emb.scene_state()
+        self.initial_q = np.concatenate([self.initial_scene.qpos[:6], [self.emb.gripper_opening()]])
         self.restore_counts: dict[str, int] = {}
         self.recoveries: list[RecoveryRecord] = []
         self.false_triggers = 0
         self.false_trigger_events: list[dict] = []  # where each false trigger fired, for inspection
         self.first_trigger_step: int | None = None
         self.recovery_steps = 0
+
+    def _embodiment_of(self, env) -> Embodiment:
+        if self._make_embodiment is None:
+            from corevla.envs.langswitch.embodiment import LangSwitchEmbodiment
+
+            return LangSwitchEmbodiment(env)
+        emb = self._make_embodiment(env)
+        missing = missing_members(emb)
+        if missing:
+            raise TypeError(f"the embodiment factory returned a {type(emb).__name__}, which lacks "
+                            f"{', '.join(missing)} of corevla.embodiment.Embodiment")
+        return emb
 
     def switch(self, instruction) -> None:
         """An online instruction switch: l' is queried from now on, l is kept for the anchor."""
@@ -225,10 +244,10 @@ class CoReController:
 
     # ------------------------------------------------------------ query
     def _query(self) -> None:
-        env, emb = self._env, self.emb
-        obs = env.observe(with_frames=True)
+        emb = self.emb
+        obs = emb.observe()
         out = self.policy.infer(obs, self.prompt, self.config.detection_samples, noise=self.gen)
-        scene = env.scene_state()
+        scene = emb.scene_state()
         if self.synth is None:
             self.synth = emb.make_synthesizer(obs)
             self.labels = {cam: emb.seg_labels(obs.seg_ids) for cam in obs.frames}

@@ -30,10 +30,6 @@ def quat_angle(q1: np.ndarray, q2: np.ndarray) -> float:
     return 2.0 * float(np.arccos(min(1.0, d)))
 
 
-def yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-
-
 def box_surface_distance(point: np.ndarray, position: np.ndarray, quaternion: np.ndarray, half_extents) -> float:
     """Signed distance from ``point`` to the surface of an oriented box (negative inside)."""
     R = quat_to_matrix(quaternion)

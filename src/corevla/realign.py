@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from corevla.config import CoReConfig
+from corevla.embodiment import Realigner
 from corevla.geometry import quat_to_matrix
 from corevla.types import ObjectPose
 
@@ -110,7 +111,7 @@ def blockers(
 
 
 def realign(
-    prims,
+    prims: Realigner,
     subset: list[str],
     rejoin: dict[str, ObjectPose],
     q_star: np.ndarray,
@@ -120,8 +121,9 @@ def realign(
 ):
     """Generator of actions; its return value is a :class:`RealignResult`.
 
-    ``prims`` is the embodiment's primitives object (``holding``, ``put_down``,
-    ``pick_and_place``, ``move_arm``; see ``envs/langswitch/primitives.py``). With
+    ``prims`` is the embodiment's primitives (:class:`corevla.embodiment.Realigner`:
+    ``holding``, ``object_poses``, ``put_down``, ``pick_and_place``, ``move_arm``; LangSwitch's
+    are ``envs/langswitch/primitives.py``). With
     ``half_extents`` the order follows :func:`restoration_order`'s footprint rules and an
     object outside ``subset`` that occupies one of its rejoin poses (:func:`blockers`) is
     restored too, recorded in ``cleared``.

@@ -32,10 +32,24 @@ def test_from_run_takes_the_first_seeds_per_skill(tmp_path, table):
     assert got["seeds"] == [1, 3]
     saved = json.loads(table.read_text())
     assert saved["p"]["M_A"] == {"push": 90} and saved["other"] == {"M_A": {"pick": 1}}  # others kept
-    with pytest.raises(ValueError, match="need 5"):
+    with pytest.raises(ValueError, match="need 5: pass --episodes 4 to use those"):
         mc.from_run(run, "p", 5, ["push"])
+    with pytest.raises(ValueError, match="no valid bare No-Switch pick episode of p: run them with `corevla eval"):
+        mc.from_run(run, "p", 1, ["pick"])
     with pytest.raises(FileNotFoundError, match="corevla eval"):
         mc.from_run(tmp_path, "p", 1, ["push"])
+
+
+def test_the_cli_says_what_is_missing_in_one_line(tmp_path, table):
+    from corevla.cli import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "episodes.jsonl").write_text(json.dumps(_rec("push", 0, 50, False)) + "\n")
+    with pytest.raises(SystemExit, match=r"corevla mincomp: p never succeeded at push in 1 clean rollouts"):
+        main(["mincomp", "--policy", "p", "--from-run", str(run), "--skills", "push", "--episodes", "1"])
+    with pytest.raises(SystemExit, match=r"corevla mincomp: .* 1 valid bare No-Switch push episodes of p, need 20"):
+        main(["mincomp", "--policy", "p", "--from-run", str(run), "--skills", "push"])
 
 
 def test_measured_by_expert_rollouts(table):

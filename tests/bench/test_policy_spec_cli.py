@@ -54,6 +54,20 @@ def test_demo_refuses_an_unknown_pair_or_timing(flag, value, expected, tmp_path)
     assert not (tmp_path / "demo").exists()
 
 
+@pytest.mark.parametrize("cmd, expected", [
+    (["eval", "--pairs", "pick-nope"], "corevla eval: unknown pair 'pick-nope'; valid pairs: pick-pick"),
+    (["eval", "--pairs", "pick-push", "--timings", "mid,late"], "corevla eval: unknown timing 'late'"),
+    (["eval", "--bench", "libero", "--skills", "pick"], "corevla eval: unknown bench 'libero'; available: langswitch"),
+    (["eval"], "corevla eval: nothing to evaluate: give --skills and/or --pairs"),
+    (["perturb", "run", "--method", "bare", "--timings", "late"], "corevla perturb run: unknown timing 'late'"),
+    (["calibrate", "--bench", "libero", "--policy", "minivla"], "corevla calibrate: unknown bench 'libero'"),
+])
+def test_an_unknown_option_value_is_one_line_naming_the_command(cmd, expected, tmp_path):
+    with pytest.raises(SystemExit, match=expected):
+        main([*cmd, "--out", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("cmd", [
     ["eval", "--policy", "expert"],
     ["calibrate", "--policy", "minivla"],
@@ -63,7 +77,7 @@ def test_demo_refuses_an_unknown_pair_or_timing(flag, value, expected, tmp_path)
 ])
 def test_an_unknown_skill_is_refused_before_any_rollout(cmd, tmp_path):
     out = [] if cmd[0] == "mincomp" else ["--out", str(tmp_path / "out")]
-    with pytest.raises(SystemExit, match="unknown skill 'stak'; valid skills: pick, push, pull, place, stack"):
+    with pytest.raises(SystemExit, match=rf"corevla {cmd[0]}.*: unknown skill 'stak'; valid skills: pick, push, pull, place, stack"):
         main([*cmd, "--skills", "pick,stak", *out])
     assert not (tmp_path / "out").exists()
 
@@ -80,6 +94,49 @@ def test_a_file_that_is_no_bank_is_refused_before_any_episode(cmd, tmp_path):
     with pytest.raises(SystemExit, match=rf"corevla {cmd[0]}.*{bad} is not a readable .npz calibration bank"):
         main([*cmd, "--policy", str(STAND_IN), "--bank", str(bad), "--out", str(tmp_path / "out")])
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("method", ["bare,bogus", "bogus"])
+def test_perturb_refuses_an_unknown_method_before_the_bank_lookup(method, tmp_path):
+    """Not "needs a detection bank" (the misleading miss of before), nor seeds run with a bank given."""
+    from corevla.policy.minivla.weights import STAND_IN
+
+    bank = STAND_IN / "bank.npz"
+    for extra in ([], ["--bank", str(bank)]):
+        with pytest.raises(SystemExit, match=r"corevla perturb run: unknown method 'bogus'; valid: bare, core.*; or bare-k8"):
+            main(["perturb", "run", "--policy", str(STAND_IN), "--method", method, "--tasks", "pick+displace",
+                  "--episodes", "1", *extra, "--out", str(tmp_path / "out")])
+        assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("cmd", [
+    ["eval", "--pairs", "pick-push", "--episodes", "1"],
+    ["demo", "--bank", "checkpoints/minivla_s33_robotface250/bank.npz"],
+])
+def test_a_policy_without_min_completion_times_is_refused_with_what_to_run(cmd, tmp_path):
+    """Switch ticks are fractions of M_A: a policy of one's own has none until `corevla mincomp`."""
+    with pytest.raises(SystemExit, match=rf"corevla {cmd[0]}: no minimum completion times M_A for policy "
+                                         r"'examples/own_policy.py:make' .*`corevla mincomp --policy"):
+        main([*cmd, "--policy", "examples/own_policy.py:make", "--out", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_per_policy_tables_find_a_checkpoint_by_its_absolute_path():
+    from corevla.envs.langswitch.pairs import load_min_completion
+    from corevla.envs.langswitch.perturb import load_phases
+    from corevla.policy.minivla.weights import STAND_IN, STAND_IN_KEY
+
+    assert STAND_IN.is_absolute() and str(STAND_IN) != STAND_IN_KEY
+    assert load_min_completion(str(STAND_IN)) == load_min_completion(STAND_IN_KEY)
+    assert load_phases(str(STAND_IN)) == load_phases(STAND_IN_KEY)
+
+
+def test_calibrate_refuses_an_out_that_is_no_npz_before_any_rollout(tmp_path):
+    from corevla.policy.minivla.weights import STAND_IN
+
+    with pytest.raises(SystemExit, match=r"corevla calibrate: a bank is one .npz file: --out must end in .npz"):
+        main(["calibrate", "--policy", str(STAND_IN), "--out", str(tmp_path / "bank.json")])
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_mincomp_from_a_folder_that_is_no_run_is_refused(tmp_path):

@@ -107,10 +107,12 @@ def test_calibrate_caps_the_rollouts_of_a_task(tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore:task 'push'.*rank-deficient:UserWarning")  # 10 episodes, not the paper's 50
-def test_calibrate_through_a_policy_server_gives_the_in_process_bank(tmp_path):
+def test_calibrate_through_a_policy_server_gives_the_in_process_bank(tmp_path, capsys):
     """``corevla calibrate --policy ws://HOST:PORT``: each rollout worker queries a
     ``corevla serve`` process, and the bank (every array and the metadata: policy
-    identity, latent width, action std) is the one calibrated in process."""
+    identity, latent width, action std) is the one calibrated in process. The in-process
+    bank is made in two runs: the first, too small to fit, keeps its rollouts, and the
+    second reads them back instead of rolling those seeds out again."""
     import numpy as np
 
     from corevla.bench.calibrate import calibrate
@@ -122,7 +124,14 @@ def test_calibrate_through_a_policy_server_gives_the_in_process_bank(tmp_path):
     proc, port = start_server_process(["--policy", policy, "--threads", "1", "--port", "0"])
     try:
         kw = dict(episodes_per_task=10, skills=["push"], workers=1)  # 7 fit and 3 calibration episodes (>= 20 queries)
+        with pytest.raises(ValueError, match=r"need >= 2 of each.*rollouts are kept in .*in_process.npz.rollouts"):
+            calibrate(policy, tmp_path / "in_process.npz", **{**kw, "episodes_per_task": 3})
+        kept = sorted(p.name for p in (tmp_path / "in_process.npz.rollouts").glob("push_*.npz"))
+        assert len(kept) >= 3 and not (tmp_path / "in_process.npz").exists()
+        capsys.readouterr()
         here = calibrate(policy, tmp_path / "in_process.npz", **kw)
+        assert f"{len(kept)} rollouts read back from" in capsys.readouterr().out
+        assert not (tmp_path / "in_process.npz.rollouts").exists()  # removed once the bank is written
         served = calibrate(f"ws://127.0.0.1:{port}", tmp_path / "served.npz", **kw)
     finally:
         proc.kill()

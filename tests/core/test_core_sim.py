@@ -97,3 +97,59 @@ def test_oracle_trigger_recovers_at_the_first_query_after_the_switch():
         assert first["trigger_step"] == rec["first_trigger_step"] > spec.switch_tick
         assert first["trigger_score"] < first["trigger_threshold"]  # the detector itself would not have fired
     env.close()
+
+
+def test_the_loop_reads_the_robot_only_through_its_embodiment():
+    """``CoReController(embodiment=...)``: every observation, scene state and synthesizer of
+    the loop comes from the factory's Embodiment; one lacking the protocol's members is refused."""
+    from corevla.core import CoReController
+    from corevla.embodiment import Embodiment, Realigner, missing_members
+    from corevla.envs.langswitch.embodiment import LangSwitchEmbodiment
+    from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.pairs import make_spec
+    from corevla.policy.minivla.weights import load_untrained_policy
+
+    class Counting(LangSwitchEmbodiment):
+        def __init__(self, env):
+            super().__init__(env)
+            self.calls = dict(observe=0, scene_state=0, make_synthesizer=0)
+
+        def observe(self):
+            self.calls["observe"] += 1
+            return super().observe()
+
+        def scene_state(self):
+            self.calls["scene_state"] += 1
+            return super().scene_state()
+
+        def make_synthesizer(self, obs):
+            self.calls["make_synthesizer"] += 1
+            return super().make_synthesizer(obs)
+
+    pol = load_untrained_policy(0)
+    bank = gaussian_bank(pol, 0.0, 1.0, seed=0)
+    env = LangSwitchEnv(camera_size=128)
+    try:
+        made = []
+        core = CoReController(pol, bank, embodiment=lambda e: made.append(Counting(e)) or made[-1])
+        spec = make_spec(0, "pick-push", "shallow", dict(pick=132, push=60, pull=55, place=144, stack=310))
+        env.reset(spec.seed, spec.old)
+        core.start(env, spec.old, spec.seed)
+        n = pol.metadata.executed_steps
+        for _ in range(2 * n):
+            core.act()
+        emb = made[0]
+        assert len(made) == 1 and isinstance(emb, Embodiment) and isinstance(emb.prims, Realigner)
+        assert missing_members(emb) == [] and core.emb is emb
+        assert emb.calls == dict(observe=2, scene_state=3, make_synthesizer=1)  # 2 queries; start's initial scene
+        assert len(core.trace) == 2
+
+        class Half:  # no synthesis, no primitives
+            def observe(self):
+                return env.observe(with_frames=True)
+
+        bad = CoReController(pol, bank, embodiment=lambda e: Half())
+        with pytest.raises(TypeError, match=r"returned a Half, which lacks .*make_synthesizer.*prims.*Embodiment"):
+            bad.start(env, spec.old, spec.seed)
+    finally:
+        env.close()

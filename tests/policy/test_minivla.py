@@ -496,6 +496,16 @@ def test_train_command_on_a_lerobot_v3_dataset(frames, tmp_path):
     assert train_main(["--data", str(tmp_path / "nothing"), "--out", str(out), "--no-progress"]) != 0
 
 
+@pytest.mark.parametrize("option", [["--steps", "-3"], ["--batch-size", "0"], ["--executed-steps", "99"]])
+def test_train_cli_refuses_bad_options_in_one_line(tmp_path, capsys, option):
+    """A config field out of range is a one-line error (exit 2), not a traceback, and nothing is written."""
+    out = tmp_path / "ckpt"
+    assert train_main(["--data", str(tmp_path), "--out", str(out), "--no-progress", *option]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("corevla train: error: ") and "Traceback" not in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
 def test_loads_and_infers_without_network(trained, tmp_path):
     """A fresh process with HF_HUB_OFFLINE=1 and every socket connection refused."""
     script = textwrap.dedent(

@@ -285,6 +285,28 @@ def test_main_rejects_unknown_policy(capsys):
         main(["--policy", "no-such-policy", "--port", "0"])
 
 
+@pytest.mark.parametrize("option, expected", [
+    (["--port", "-5"], "argument --port: want a whole number from 0 to 65535, got '-5'"),
+    (["--max-samples", "0"], "argument --max-samples: want a whole number >= 1, got '0'"),
+    (["--max-frame-mb", "-1"], "argument --max-frame-mb: want a size in MiB above 0, got '-1'"),
+])
+def test_main_refuses_bad_limits_before_loading(option, expected, capsys):
+    with pytest.raises(SystemExit):
+        main(["--policy", "no-such-policy", *option])  # the parser answers before any policy is looked up
+    assert expected in capsys.readouterr().err
+
+
+def test_main_names_a_port_already_taken():
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(SystemExit, match=rf"corevla serve: cannot listen on 127.0.0.1:{port}: .*pick another --port"):
+            main(["--policy", "toy_policy:make_policy", "--port", str(port), "--log-level", "WARNING"])
+
+
 def test_fuzz_fast(load_benchmark):
     """A shorter run of benchmarks/fuzz_server.py: every payload answered, server intact."""
     fuzz = load_benchmark("fuzz_server")

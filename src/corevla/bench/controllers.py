@@ -122,8 +122,25 @@ def default_bank(policy: str) -> Path | None:
     return folder / BUNDLED_BANK.name
 
 
+def is_method_factory(method: str) -> bool:
+    """A method of one's own: ``path/to/file.py:FACTORY`` or ``package.module:FACTORY``."""
+    return ":" in method
+
+
+def resolve_method_factory(method: str):
+    """The factory of a method of one's own, imported (no policy or bank is loaded).
+    ``factory(policy, bank)`` gets the loaded Policy and the detection bank's path (None
+    when the run has none) and returns a :class:`Controller`. Raises ValueError."""
+    from corevla.policy.registry import resolve_factory
+
+    try:
+        return resolve_factory(method, what="method")
+    except (ImportError, AttributeError, FileNotFoundError, ValueError) as e:
+        raise ValueError(f"method factory {method!r} cannot be loaded: {e}") from e
+
+
 class MethodSpec(NamedTuple):
-    variant: str  # "bare" or a CoRe variant (corevla.core.VARIANTS)
+    variant: str  # "bare", a CoRe variant (corevla.core.VARIANTS) or a method factory spec
     threshold: str  # the detector's threshold kind: "quantile" or "conformal"
     oracle: bool  # a trigger at the switch (detection oracle), besides the detector's own
     anchor_space: str = "joint"  # Eq. 4's unchanged-instruction d_t: "joint" or "tcp" (+tcp)
@@ -139,6 +156,9 @@ def parse_method(method: str) -> MethodSpec:
     instead of joint space)."""
     from corevla.core import VARIANTS
 
+    if is_method_factory(method):
+        resolve_method_factory(method)
+        return MethodSpec(method, "quantile", False)
     for old, advice in RETIRED_SUFFIXES.items():
         if old in method:
             raise ValueError(f"method {method!r}: {advice}")
@@ -150,7 +170,7 @@ def parse_method(method: str) -> MethodSpec:
     if variant not in VARIANTS:
         raise ValueError(f"unknown method {method!r}; valid: bare, {', '.join(VARIANTS)}, each variant "
                          f"optionally with {CONFORMAL_SUFFIX}, {ORACLE_SUFFIX} and/or {TCP_SUFFIX} "
-                         f"(e.g. core{CONFORMAL_SUFFIX})")
+                         f"(e.g. core{CONFORMAL_SUFFIX}), or a method of your own as FILE.py:FACTORY")
     return spec
 
 
@@ -170,13 +190,16 @@ def make_controller(policy, method: str = "bare", bank: str | None = None) -> Co
     server's ``ws://HOST:PORT``), or a Policy object (e.g. a ``RemotePolicy``), run bare or
     wrapped by CoRe (``method`` = core, core-no-subset, anchor-rollback, episode-reset,
     each optionally ``+conformal``, ``+oracle`` and/or ``+tcp``, see :func:`parse_method`; these need the detection
-    ``bank`` made by ``corevla calibrate``)."""
+    ``bank`` made by ``corevla calibrate``), or by a method of one's own (``FILE.py:FACTORY``,
+    :func:`resolve_method_factory`)."""
     if policy == "expert":
         if method != "bare":
             raise ValueError("the scripted expert runs bare only")
         return ExpertController()
     from corevla.policy.registry import load_policy
 
+    if is_method_factory(method):
+        return _own_method(policy, method, bank)
     variant, threshold, oracle, anchor_space = parse_method(method)
     if variant != "bare" and bank is None:
         name = policy if isinstance(policy, str) else policy.metadata.name
@@ -190,3 +213,19 @@ def make_controller(policy, method: str = "bare", bank: str | None = None) -> Co
 
     config = dataclasses.replace(CoReConfig(), anchor_space=anchor_space)
     return CoReController(pol, load_bank(bank), config=config, variant=variant, threshold=threshold, oracle=oracle)
+
+
+def _own_method(policy, method: str, bank: str | None) -> Controller:
+    """A method of one's own (``FILE.py:FACTORY``): ``factory(policy, bank)`` around the
+    loaded policy, checked for the Controller members the episode loops call."""
+    from corevla.embodiment import missing_members
+    from corevla.policy.registry import load_policy
+
+    factory = resolve_method_factory(method)
+    pol = load_policy(policy) if isinstance(policy, str) else policy
+    ctl = factory(pol, bank)
+    missing = missing_members(ctl, Controller)  # the protocol's own member list, as for an Embodiment
+    if missing:
+        raise TypeError(f"method factory {method!r} returned a {type(ctl).__name__}, which lacks "
+                        f"{', '.join(missing)} of corevla.bench.controllers.Controller")
+    return ctl

@@ -206,11 +206,11 @@ def run_demo(out: Path, pair: str = DEMO_PAIR, timing: str = DEMO_TIMING, seed: 
         return expert_demo(out, pair, timing, seed, every)
     if note:
         print("note: " + note)
-    out.mkdir(parents=True, exist_ok=True)
-    pol = load_policy(policy_server or policy)  # a ws:// address loads as a RemotePolicy
     if not bank_path.is_file():
         raise FileNotFoundError(f"no detection bank at {bank_path}: make one with `corevla calibrate --policy {policy}`")
-    spec = make_spec(seed, pair, timing, load_min_completion(key))
+    spec = make_spec(seed, pair, timing, load_min_completion(key))  # before any output: M_A may be unmeasured
+    out.mkdir(parents=True, exist_ok=True)
+    pol = load_policy(policy_server or policy)  # a ws:// address loads as a RemotePolicy
     env = LangSwitchEnv(camera_size=128, human_render=True)
     bare, f_bare = _rollout(env, PolicyController(pol), spec, "bare", every)
     core_ctl = CoReController(pol, load_bank(bank_path))

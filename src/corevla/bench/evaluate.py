@@ -14,7 +14,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from corevla.bench.manifest import SEED_BAND, Cell, Manifest, ManifestError, build_manifest
-from corevla.bench.store import append_record, read_records  # noqa: F401  (moved there; kept importable here)
 from corevla.bench.tables import summary_markdown
 
 EvalCell = Cell  # the first version's name
@@ -42,6 +41,16 @@ def _check_methods(policy: str, methods: list[str], will_run: bool) -> None:
             raise ManifestError(str(e)) from None
         if will_run and policy == "expert" and m != "bare":
             raise ManifestError(f"the scripted expert runs bare only, not {m!r}")
+
+
+def _min_completion(policy: str) -> dict[str, int]:
+    """The policy's M_A, which places the switch ticks; a ManifestError before any output when unmeasured."""
+    from corevla.envs.langswitch.pairs import MinCompletionMissing, load_min_completion
+
+    try:
+        return load_min_completion(policy)
+    except MinCompletionMissing as e:
+        raise ManifestError(str(e)) from None
 
 
 def _bank_beside(policy: str, methods: list[str]) -> Path:
@@ -99,15 +108,11 @@ def evaluate(
             bank = _bank_beside(policy, methods)
         if bank is not None and not manifest_only:
             readable_bank(bank, ManifestError)  # before the validity pass, not in every worker
+        m_a = _min_completion(policy) if any(c.timing is not None for c in cells) else None
     pool = make_pool(backend, workers, address, policy_server)
     try:
         with run_lock(out):
             if manifest is None:
-                m_a = None
-                if any(c.timing is not None for c in cells):
-                    from corevla.envs.langswitch.pairs import load_min_completion
-
-                    m_a = load_min_completion(policy)
                 man = build_manifest(
                     policy,
                     methods,

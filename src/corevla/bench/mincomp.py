@@ -55,7 +55,10 @@ def from_run(run_dir: Path, policy: str, episodes: int, skills: list[str], fallb
     for skill in skills:
         mine = sorted((r for r in recs if r["task"] == skill), key=lambda r: r["seed"])[:episodes]
         if len(mine) < episodes:
-            raise ValueError(f"{run_dir}: {len(mine)} bare No-Switch {skill} episodes of {policy}, need {episodes}")
+            raise ValueError(f"{run_dir}: {len(mine)} valid bare No-Switch {skill} episodes of {policy}, need "
+                             f"{episodes}: pass --episodes {len(mine)} to use those" if mine else
+                             f"{run_dir}: no valid bare No-Switch {skill} episode of {policy}: run them with "
+                             f"`corevla eval --policy {policy} --skills {skill} --out DIR`")
         m_a[skill], rates[skill] = _earliest_success(policy, skill, mine, fallback)
         seeds += [r["seed"] for r in mine]
     return _merge(policy, m_a, rates, episodes, [min(seeds), max(seeds)], fallback)

@@ -113,7 +113,7 @@ def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "b
         rec.update(valid=False, invalid_reason=f"scene construction failed: {e}", wall_s=time.perf_counter() - t0)
         return rec
     controller.start(env, ins, spec.seed)
-    if clean_reference is not None:
+    if clean_reference is not None and hasattr(controller, "set_clean_reference"):  # a method of one's own may not
         controller.set_clean_reference(*clean_reference)
     rng = np.random.default_rng([int(spec.seed), INJECTION_STREAM])
     fired, lift, hold, knock = False, None, 0, []
@@ -269,6 +269,20 @@ def run_seed(worker, task: dict) -> dict:
     return {"records": out}
 
 
+def check_methods(methods: list[str]) -> None:
+    """Refuse an unknown method before any seed runs: ``bare``, ``bare-k8``, or a CoRe variant
+    or method of one's own that :func:`corevla.bench.controllers.parse_method` accepts (its
+    ValueError names the valid ones)."""
+    from corevla.bench.controllers import parse_method
+
+    for m in methods:
+        if m != BARE_AS_CORE:
+            try:
+                parse_method(m)
+            except ValueError as e:
+                raise ValueError(f"{e}; or {BARE_AS_CORE} (the policy queried as CoRe queries it)") from None
+
+
 def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings: list[str], episodes: int, out,
                      workers: int = 1, bank=None, seed_start: int = 0, seed_stop: int = 400,
                      policy_server: str | None = None) -> list[dict]:
@@ -285,6 +299,7 @@ def run_perturbation(policy: str, methods: list[str], tasks: list[str], timings:
 
     if not methods or methods[0] != "bare":
         raise ValueError(f"methods must start with bare, whose episode decides validity (got {methods})")
+    check_methods(methods)
     for t in tasks:
         P.parse_task(t)
     check_policy(policy, policy_server)

@@ -26,8 +26,6 @@ import numpy as np
 
 # LeRobot's VideoEncoderConfig names ("h264", "libsvtav1", ...) -> the ffmpeg encoder we run.
 _ENCODERS = {"h264": "libx264", "libx264": "libx264", "libsvtav1": "libsvtav1", "av1": "libsvtav1"}
-# What LeRobot records as `video.codec` (PyAV's codec.canonical_name) for each encoder.
-CANONICAL_CODEC = {"libx264": "h264", "libsvtav1": "av1"}
 
 
 class VideoError(RuntimeError):

@@ -56,15 +56,17 @@ def registered_policies() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def _resolve(spec: str) -> Callable[..., Policy]:
+def resolve_factory(spec: str, what: str = "policy") -> Callable:
+    """The callable named by ``spec``, ``package.module:attr`` or ``path/to/file.py:attr``
+    (a file is imported once per process). ``what`` names the thing in the errors."""
     target, _, attr = spec.rpartition(":")
     if not target or not attr:
         raise ValueError(f"factory spec {spec!r} must look like 'module:attr' or 'file.py:attr'")
     if target.endswith(".py"):
         path = Path(target).resolve()
         if not path.is_file():
-            raise FileNotFoundError(f"policy factory file {path} does not exist")
-        mod_name = f"_corevla_policy_{path.stem}_{abs(hash(str(path)))}"
+            raise FileNotFoundError(f"{what} factory file {path} does not exist")
+        mod_name = f"_corevla_{what.replace(' ', '_')}_{path.stem}_{abs(hash(str(path)))}"
         if mod_name in sys.modules:
             module = sys.modules[mod_name]
         else:
@@ -77,7 +79,7 @@ def _resolve(spec: str) -> Callable[..., Policy]:
     try:
         return getattr(module, attr)
     except AttributeError:
-        raise AttributeError(f"{target} has no attribute {attr!r} (from policy spec {spec!r})") from None
+        raise AttributeError(f"{target} has no attribute {attr!r} (from {what} spec {spec!r})") from None
 
 
 def _lerobot_family(folder: Path) -> str | None:
@@ -102,7 +104,7 @@ def resolve_policy(name_or_path: str) -> Callable[..., Policy]:
         return functools.partial(RemotePolicy, name_or_path)
     if name_or_path in _REGISTRY:
         factory = _REGISTRY[name_or_path]
-        return _resolve(factory) if isinstance(factory, str) else factory
+        return resolve_factory(factory) if isinstance(factory, str) else factory
     path = Path(name_or_path)
     if (path.is_dir() and (path / "model.safetensors").is_file() and not (path / "config.json").is_file()) or (
         path.is_file() and path.suffix == ".safetensors"
@@ -119,7 +121,7 @@ def resolve_policy(name_or_path: str) -> Callable[..., Policy]:
         )
     if ":" in name_or_path and not path.exists():
         try:
-            return _resolve(name_or_path)
+            return resolve_factory(name_or_path)
         except (ImportError, AttributeError, FileNotFoundError, ValueError) as e:
             raise PolicySpecError(f"policy factory {name_or_path!r} cannot be loaded: {e}") from e
     raise PolicySpecError(

@@ -513,6 +513,30 @@ def _parse_option(text: str) -> tuple[str, object]:
         return k, v
 
 
+def _int_in(lo: int, hi: int | None = None):
+    """An argparse type: a whole number in [lo, hi] (no upper bound when ``hi`` is None)."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = None
+        if v is None or v < lo or (hi is not None and v > hi):
+            span = f"from {lo} to {hi}" if hi is not None else f">= {lo}"
+            raise argparse.ArgumentTypeError(f"want a whole number {span}, got {text!r}")
+        return v
+    return parse
+
+
+def _positive_mb(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = 0.0
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"want a size in MiB above 0, got {text!r}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="corevla serve",
@@ -520,16 +544,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--policy", required=True, help="registered name, module:factory, file.py:factory or a LeRobot checkpoint folder")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; 0.0.0.0 exposes it to the network)")
-    p.add_argument("--port", type=int, default=8000, help="TCP port; 0 picks a free one (printed on start)")
+    p.add_argument("--port", type=_int_in(0, 65535), default=8000, help="TCP port; 0 picks a free one (printed on start)")
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key <key>' on connect")
     p.add_argument("--option", action="append", type=_parse_option, default=[], metavar="KEY=VALUE",
                    help="keyword for the policy factory (VALUE parsed as JSON when it parses); repeatable")
     p.add_argument("--default-prompt", default=None, help="prompt used when a request carries none")
-    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads for inference")
-    p.add_argument("--max-frame-mb", type=float, default=ServeLimits.max_frame_bytes / 2**20)
-    p.add_argument("--max-array-mb", type=float, default=ServeLimits.max_array_bytes / 2**20)
-    p.add_argument("--max-samples", type=int, default=ServeLimits.max_samples)
-    p.add_argument("--max-connections", type=int, default=ServeLimits.max_connections)
+    p.add_argument("--threads", type=_int_in(1), default=None, help="torch.set_num_threads for inference")
+    p.add_argument("--max-frame-mb", type=_positive_mb, default=ServeLimits.max_frame_bytes / 2**20)
+    p.add_argument("--max-array-mb", type=_positive_mb, default=ServeLimits.max_array_bytes / 2**20)
+    p.add_argument("--max-samples", type=_int_in(1), default=ServeLimits.max_samples)
+    p.add_argument("--max-connections", type=_int_in(1), default=ServeLimits.max_connections)
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -572,6 +596,9 @@ def main(argv=None) -> int:
         asyncio.run(run())
     except KeyboardInterrupt:
         pass
+    except OSError as e:  # the bind: port taken, or an address this machine does not have
+        raise SystemExit(f"corevla serve: cannot listen on {args.host}:{args.port}: {e.strerror or e}; "
+                         "pick another --port (0 picks a free one) or --host") from None
     return 0
 
 

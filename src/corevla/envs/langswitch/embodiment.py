@@ -1,4 +1,5 @@
-"""What CoRe needs from LangSwitch, built only from what a real robot has.
+"""LangSwitch's :class:`corevla.embodiment.Embodiment`: what CoRe needs from it, built only
+from what a real robot has.
 
 RGB-D + segmentation frames and calibration (``LangSwitchEnv.observe``), joint angles,
 object poses, object geometry, the robot model (URDF + FK), the wrist-camera mount, the
@@ -15,7 +16,7 @@ from corevla.envs.langswitch.env import LangSwitchEnv
 from corevla.envs.langswitch.instructions import Instruction, parse
 from corevla.envs.langswitch.primitives import Primitives
 from corevla.geometry import pose_matrix
-from corevla.types import ObjectPose
+from corevla.types import ObjectPose, Observation, SceneState
 
 
 def langswitch_arm_model():
@@ -27,10 +28,22 @@ def langswitch_arm_model():
 
 
 class LangSwitchEmbodiment:
+    """The xArm6 on the LangSwitch table (satisfies ``corevla.embodiment.Embodiment``)."""
+
     def __init__(self, env: LangSwitchEnv, prims: Primitives | None = None):
         self.env = env
         self.prims = prims or Primitives(env)
         self._arm = None
+
+    # -------------------------------------------------------------- observation
+    def observe(self) -> Observation:
+        return self.env.observe(with_frames=True)
+
+    def scene_state(self) -> SceneState:
+        return self.env.scene_state()
+
+    def gripper_opening(self) -> float:
+        return self.env.gripper_opening()
 
     # -------------------------------------------------------------- geometry
     @property

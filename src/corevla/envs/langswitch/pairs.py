@@ -116,15 +116,42 @@ def switch_tick(timing: str, m_a: int) -> int:
     return max(MIN_SWITCH_TICK, math.floor(TIMINGS[timing] * m_a))
 
 
+class MinCompletionMissing(LookupError):
+    """No minimum completion times M_A were measured for a policy (``corevla mincomp``)."""
+
+
+_SOURCE_ROOT = Path(__file__).resolve().parents[4]  # the checkout, when run from it
+
+
+def table_key(table: dict, policy: str) -> str | None:
+    """The key of a per-policy table (min_completion.json, perturb_phases.json) that names
+    ``policy``: the same string, or, for a checkpoint path, a key naming the same folder
+    (relative keys read against the working directory and the checkout's root), so that
+    ``/abs/path/checkpoints/X`` finds ``checkpoints/X``."""
+    if policy in table:
+        return policy
+    path = Path(policy)
+    if not path.exists():
+        return None
+    target = path.resolve()
+    for key in table:
+        if any((base / key).resolve() == target for base in (Path.cwd(), _SOURCE_ROOT)):
+            return key
+    return None
+
+
 def load_min_completion(policy: str) -> dict[str, int]:
-    """M_A per skill for ``policy`` (written by ``corevla mincomp``)."""
+    """M_A per skill for ``policy`` (written by ``corevla mincomp``); raises
+    :class:`MinCompletionMissing` with what to run when there are none."""
     table = json.loads(MIN_COMPLETION_FILE.read_text()) if MIN_COMPLETION_FILE.exists() else {}
-    if policy not in table:
-        raise KeyError(
-            f"no minimum completion times for policy {policy!r} in {MIN_COMPLETION_FILE}; "
-            f"measure them with `corevla mincomp --policy {policy}` (known: {', '.join(table) or 'none'})"
+    key = table_key(table, policy)
+    if key is None:
+        raise MinCompletionMissing(
+            f"no minimum completion times M_A for policy {policy!r} in {MIN_COMPLETION_FILE} (switch ticks are "
+            f"fractions of M_A): measure them with `corevla mincomp --policy {policy}`, or from a No-Switch run "
+            f"with `corevla mincomp --policy {policy} --from-run DIR` (known: {', '.join(table) or 'none'})"
         )
-    return {k: int(v) for k, v in table[policy]["M_A"].items()}
+    return {k: int(v) for k, v in table[key]["M_A"].items()}
 
 
 def make_spec(seed: int, task: str, timing: str | None, m_a: dict[str, int] | None) -> EpisodeSpec:

@@ -133,17 +133,18 @@ def perturb_tick(timing: str, phase_len: int, floor: int = 1) -> int:
 def load_phases(policy: str) -> dict[str, dict[str, int]]:
     """The policy's measured phases per skill, with ``completion`` = its M_A (the switch
     protocol's minimum completion time, `corevla mincomp`) where that was measured."""
-    from corevla.envs.langswitch.pairs import load_min_completion
+    from corevla.envs.langswitch.pairs import MinCompletionMissing, load_min_completion, table_key
 
     table = json.loads(PHASES_FILE.read_text()) if PHASES_FILE.exists() else {}
-    if policy not in table:
+    key = table_key(table, policy)
+    if key is None:
         raise PerturbationError(
             f"no perturbation phases for policy {policy!r} in {PHASES_FILE}; measure them with "
             f"`corevla perturb phases --policy {policy}` (known: {', '.join(table) or 'none'})")
-    phases = {k: dict(v) for k, v in table[policy]["phases"].items()}
+    phases = {k: dict(v) for k, v in table[key]["phases"].items()}
     try:
         m_a = load_min_completion(policy)
-    except KeyError:
+    except MinCompletionMissing:
         m_a = {}
     for skill, steps in m_a.items():
         phases.setdefault(skill, {})["completion"] = int(steps)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import sapien
 
-from corevla.envs.langswitch.env import ARM_DOF, GRIPPER_CLOSED, GRIPPER_OPEN, LangSwitchEnv
+from corevla.envs.langswitch.env import ARM_DOF, LangSwitchEnv
 
 Actions = Generator[np.ndarray, None, object]
 
@@ -308,5 +308,3 @@ def run(env: LangSwitchEnv, actions: Iterator[np.ndarray], max_steps: int | None
         if max_steps is not None and n >= max_steps:
             return None
 
-
-GRIPPER = {"open": GRIPPER_OPEN, "closed": GRIPPER_CLOSED}

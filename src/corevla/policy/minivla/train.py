@@ -555,17 +555,18 @@ def _drop_specs(values: list[str], data: list[str]) -> tuple[str, ...]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    model = replace(
-        MiniVLAConfig(), chunk_length=args.chunk_length, executed_steps=args.executed_steps,
-        euler_steps=args.euler_steps, vision_grid=args.vision_grid,
-        keypoint_heads=args.keypoint_heads, keypoint_static=args.keypoint_static,
-    )
-    cfg = TrainConfig(
-        steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps, seed=args.seed,
-        ckpt_every=args.ckpt_every, threads=args.threads, model=model, keypoint_mask_weight=args.keypoint_mask_weight,
-        keypoint_slot0=args.keypoint_slot0, snippet_skip=args.snippet_skip,
-    )
-    try:
+    try:  # the configs check their own fields: a bad option is one line, before any data is read
+        model = replace(
+            MiniVLAConfig(), chunk_length=args.chunk_length, executed_steps=args.executed_steps,
+            euler_steps=args.euler_steps, vision_grid=args.vision_grid,
+            keypoint_heads=args.keypoint_heads, keypoint_static=args.keypoint_static,
+        )
+        cfg = TrainConfig(
+            steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+            seed=args.seed, ckpt_every=args.ckpt_every, threads=args.threads, model=model,
+            keypoint_mask_weight=args.keypoint_mask_weight, keypoint_slot0=args.keypoint_slot0,
+            snippet_skip=args.snippet_skip,
+        )
         cfg = replace(cfg, drop_episodes=_drop_specs(args.drop, args.data),
                       source_weights=_source_specs(args.source_weight, args.data, "--source-weight", "W",
                                                     "W/demos40x=2"))
