@@ -22,6 +22,7 @@ import numpy as np
 
 from corevla.types import ObjectPose, Observation, SceneState
 
+
 class PrimitiveOutcome(Protocol):
     """The ``return`` value of a primitive: ``ok``, and if not, a ``reason`` for the
     structured intervention request (``attempts`` where a primitive retries)."""

@@ -78,3 +78,19 @@ def test_a_skill_never_completed_is_an_error_or_takes_the_named_fallback(tmp_pat
     (run / "episodes.jsonl").write_text(json.dumps(_rec("stack", 1, 400, True)) + "\n")
     got = mc.from_run(run, "p", 1, ["stack"], fallback="other")
     assert got["M_A"]["stack"] == 400 and "M_A_source" not in got
+
+
+def test_a_checkpoint_named_another_way_updates_its_own_entry(tmp_path, table, monkeypatch):
+    """Records and the table name the checkpoint ``ckpt/x``; measured with its absolute
+    path, its records are found and its entry updated, not a second one added."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ckpt" / "x").mkdir(parents=True)
+    saved = json.loads(table.read_text())
+    saved["ckpt/x"] = {"M_A": {"pick": 55}}
+    table.write_text(json.dumps(saved))
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "episodes.jsonl").write_text(json.dumps(_rec("push", 0, 70, True, policy="ckpt/x")) + "\n")
+    got = mc.from_run(run, str(tmp_path / "ckpt" / "x"), 1, ["push"])
+    assert got["M_A"] == {"pick": 55, "push": 70}
+    assert sorted(json.loads(table.read_text())) == ["ckpt/x", "other"]

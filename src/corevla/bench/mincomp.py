@@ -2,7 +2,8 @@
 
 Paper, Appendix "Perturbation Injection and Timing": M_A is measured per backbone over
 20 clean rollouts per skill; switch ticks are fractions of it. Results are merged into
-``envs/langswitch/min_completion.json`` under the policy's name.
+``envs/langswitch/min_completion.json`` under the policy's name (a checkpoint path given
+another way, absolute say, updates the entry that names the same folder: ``pairs.table_key``).
 
 ``from_run`` reads the same figure from the bare No-Switch records of a ``corevla eval``
 run instead of rolling out again: per skill the first ``episodes`` seeds in seed order.
@@ -21,7 +22,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from corevla.envs.langswitch.pairs import MIN_COMPLETION_FILE, make_spec
+from corevla.envs.langswitch.pairs import MIN_COMPLETION_FILE, make_spec, table_key
 
 
 def measure_min_completion(policy: str, episodes: int, seed_start: int, skills: list[str],
@@ -49,8 +50,9 @@ def from_run(run_dir: Path, policy: str, episodes: int, skills: list[str], fallb
     from corevla.bench.report import load_runs
 
     recs = [r for r, _ in load_runs([Path(run_dir)])[0]
-            if r.get("family") == "no-switch" and r.get("method") == "bare" and r.get("valid")
-            and r.get("policy") == policy]
+            if r.get("family") == "no-switch" and r.get("method") == "bare" and r.get("valid")]
+    named = table_key(dict.fromkeys(r["policy"] for r in recs if r.get("policy")), policy)  # the run's name for it
+    recs = [r for r in recs if r.get("policy") == named]
     m_a, rates, seeds = {}, {}, []
     for skill in skills:
         mine = sorted((r for r in recs if r["task"] == skill), key=lambda r: r["seed"])[:episodes]
@@ -78,11 +80,12 @@ def _earliest_success(policy: str, skill: str, recs: list[dict], fallback: str |
 
 def _merge(policy: str, m_a: dict, rates: dict, episodes: int, seeds: list[int], fallback: str | None = None) -> dict:
     table = json.loads(MIN_COMPLETION_FILE.read_text()) if MIN_COMPLETION_FILE.exists() else {}
+    policy = table_key(table, policy) or policy  # the entry already naming this checkpoint, if any
     entry = table.get(policy, {})  # skills not measured now keep their earlier values
     source = {k: v for k, v in entry.get("M_A_source", {}).items() if k not in m_a}
     missing = [k for k, v in m_a.items() if v is None]
     if missing:
-        ref = table.get(fallback, {}).get("M_A", {})
+        ref = table.get(table_key(table, fallback) or fallback, {}).get("M_A", {})
         if any(k not in ref for k in missing):
             raise RuntimeError(f"fallback {fallback!r} has no M_A for {', '.join(k for k in missing if k not in ref)} "
                                f"in {MIN_COMPLETION_FILE}; measure it first with `corevla mincomp --policy {fallback}`")
