@@ -199,11 +199,13 @@ def run_perturbed_episode(env, controller, spec: P.PerturbSpec, method: str = "b
 
 def measure_phases(policy: str, episodes: int, seed_start: int, skills: list[str]) -> dict:
     """Pre-contact and carry phase lengths per skill over clean rollouts (successes only),
-    merged into ``perturb_phases.json`` under the policy's name."""
+    merged into ``perturb_phases.json`` under the policy's name (the entry already naming
+    the same checkpoint folder, if any: ``pairs.table_key``)."""
     from tqdm import tqdm
 
     from corevla.bench.controllers import make_controller
     from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.pairs import table_key
 
     env, ctl = LangSwitchEnv(), make_controller(policy)
     phases, rates = {}, {}
@@ -221,6 +223,7 @@ def measure_phases(policy: str, episodes: int, seed_start: int, skills: list[str
             phases[skill] = {k: int(min(v)) for k, v in (("pre_contact", pre), ("carry", carry)) if v}
     env.close()
     table = json.loads(P.PHASES_FILE.read_text()) if P.PHASES_FILE.exists() else {}
+    policy = table_key(table, policy) or policy
     entry = table.get(policy, {})
     table[policy] = dict(phases={**entry.get("phases", {}), **phases},
                          success_rate={**entry.get("success_rate", {}), **rates}, episodes=episodes,
