@@ -96,12 +96,13 @@ class SwitchAnchor:
     drive_s: float = 0.0
 
 
-def drive_to_switch(env, planner, spec, capture_every: int = CAPTURE_EVERY) -> SwitchAnchor | str:
+def drive_to_switch(env, planner, spec, capture_every: int = CAPTURE_EVERY, on_capture=None) -> SwitchAnchor | str:
     """Drive ``spec``'s pre-switch instruction with the scripted expert to the switch tick.
 
     Captures at every policy query (control steps 0, N, 2N, ...) and at the switch tick,
     then sets the anchor. Returns the anchor or, for an invalid episode (paper's validity
-    rules), the reason.
+    rules), the reason. ``on_capture(obs, scene)``, if given, sees every capture too (a
+    second synthesizer fed another way, ``tools/capture_resolution.py``).
     """
     from corevla.envs.langswitch.embodiment import LangSwitchEmbodiment
     from corevla.envs.langswitch.expert import ScriptedExpert
@@ -126,6 +127,8 @@ def drive_to_switch(env, planner, spec, capture_every: int = CAPTURE_EVERY) -> S
             state["labels"] = {cam: emb.seg_labels(obs.seg_ids) for cam in obs.frames}
         state["synth"].capture(obs.frames, state["labels"], {n: o for n, o in scene.objects.items()})
         state["n"] += 1
+        if on_capture is not None:
+            on_capture(obs, scene)
         return obs, scene
 
     for step in range(spec.switch_tick):
@@ -440,7 +443,7 @@ def _append(p: Path, rec: dict) -> None:
         f.write(json.dumps(rec) + "\n")
 
 
-def iter_anchors(env, seed_start: int, seen: set[int], capture_every: int = CAPTURE_EVERY):
+def iter_anchors(env, seed_start: int, seen: set[int], capture_every: int = CAPTURE_EVERY, on_capture=None):
     """Walk seeds from ``seed_start``, skipping ``seen``: yields (seed, spec, anchor, planner),
     the anchor a :class:`SwitchAnchor` at the switch or the reason string it is invalid.
     The caller closes each anchor's synthesizer; the planner is built on the first reset."""
@@ -455,7 +458,7 @@ def iter_anchors(env, seed_start: int, seen: set[int], capture_every: int = CAPT
             if planner is None:
                 env.reset(spec.seed, spec.old)
                 planner = Planner(env)
-            yield seed, spec, drive_to_switch(env, planner, spec, capture_every=capture_every), planner
+            yield seed, spec, drive_to_switch(env, planner, spec, capture_every, on_capture), planner
         seed += 1
 
 
