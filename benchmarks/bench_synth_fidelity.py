@@ -101,8 +101,8 @@ def drive_to_switch(env, planner, spec, capture_every: int = CAPTURE_EVERY, on_c
 
     Captures at every policy query (control steps 0, N, 2N, ...) and at the switch tick,
     then sets the anchor. Returns the anchor or, for an invalid episode (paper's validity
-    rules), the reason. ``on_capture(obs, scene)``, if given, sees every capture too (a
-    second synthesizer fed another way, ``tools/capture_resolution.py``).
+    rules), the reason. ``on_capture(emb, obs, scene)``, if given, sees every capture too
+    (a second synthesizer fed another way, ``tools/capture_resolution.py``).
     """
     from corevla.envs.langswitch.embodiment import LangSwitchEmbodiment
     from corevla.envs.langswitch.expert import ScriptedExpert
@@ -128,7 +128,7 @@ def drive_to_switch(env, planner, spec, capture_every: int = CAPTURE_EVERY, on_c
         state["synth"].capture(obs.frames, state["labels"], {n: o for n, o in scene.objects.items()})
         state["n"] += 1
         if on_capture is not None:
-            on_capture(obs, scene)
+            on_capture(emb, obs, scene)
         return obs, scene
 
     for step in range(spec.switch_tick):

@@ -31,28 +31,20 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
-def run_seed(seed: int, env, hi_env, planner_box: list, policy, config) -> dict | str:
-    """One anchor: its record, or why it has none."""
+def run_seed(spec, env, hi_env, planner, policy, config) -> dict | str:
+    """The anchor of one benchmark episode (``bench_synth_fidelity.anchor_spec``): its
+    record, or why it has none."""
     import torch
 
     import bench_rollout_fidelity as rf
     import bench_synth_fidelity as sf
-    from corevla.envs.langswitch.embodiment import LangSwitchEmbodiment
-    from corevla.envs.langswitch.pairs import load_min_completion
-    from corevla.envs.langswitch.planner import Planner
-    from corevla.envs.langswitch.primitives import Primitives
     from corevla.imagine import imagine
     from corevla.synth import SynthesisError
 
-    spec = sf.anchor_spec(seed, load_min_completion("expert"))
-    if not planner_box:  # as iter_anchors: the planner is built on the first reset
-        env.reset(spec.seed, spec.old)
-        planner_box.append(Planner(env))
     hi_env.reset(spec.seed, spec.old)  # the same scene, rendered at the capture size
-    emb = LangSwitchEmbodiment(env, Primitives(env, planner_box[0]))  # the mirror's labels and cameras
     hi = {}
 
-    def mirror(obs, scene):
+    def mirror(emb, obs, scene):  # emb: the episode's own embodiment (labels, cameras, arm model)
         hi_env.set_scene_state(scene)
         hobs = hi_env.observe(with_frames=True)
         if not hi:
@@ -60,7 +52,7 @@ def run_seed(seed: int, env, hi_env, planner_box: list, policy, config) -> dict 
             hi["labels"] = {c: emb.seg_labels(hobs.seg_ids) for c in hobs.frames}
         hi["synth"].capture(hobs.frames, hi["labels"], dict(scene.objects))
 
-    a = sf.drive_to_switch(env, planner_box[0], spec, on_capture=mirror)
+    a = sf.drive_to_switch(env, planner, spec, on_capture=mirror)
     try:
         if isinstance(a, str):
             return a
@@ -85,7 +77,7 @@ def run_seed(seed: int, env, hi_env, planner_box: list, policy, config) -> dict 
             except SynthesisError as e:
                 div[name] = f"{type(e).__name__}: {e}"
         voxels = {"policy_size": len(a.synth.stores.background), "capture_size": len(hi["synth"].stores.background)}
-        return dict(seed=seed, pair=spec.task, timing=spec.timing, held=a.held, div_cm=div, background_voxels=voxels)
+        return dict(seed=spec.seed, pair=spec.task, timing=spec.timing, held=a.held, div_cm=div, background_voxels=voxels)
     finally:
         if not isinstance(a, str):
             a.synth.close()
@@ -121,6 +113,8 @@ def main(argv=None) -> None:
     ap.add_argument("--out", type=Path, required=True, help="JSONL to append one line per anchor to")
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s]
+    if not seeds:
+        ap.error("--seeds names no seed")
     if args.capture_size < 16:
         ap.error(f"--capture-size must be at least 16 px, got {args.capture_size}")
 
@@ -129,8 +123,11 @@ def main(argv=None) -> None:
     from tqdm import tqdm
 
     import bench_rollout_fidelity as rf
+    import bench_synth_fidelity as sf
     from corevla.config import CoReConfig
     from corevla.envs.langswitch.env import LangSwitchEnv
+    from corevla.envs.langswitch.pairs import load_min_completion
+    from corevla.envs.langswitch.planner import Planner
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -139,12 +136,16 @@ def main(argv=None) -> None:
     env = LangSwitchEnv(camera_size=policy.metadata.image_size[0])
     hi_env = LangSwitchEnv(camera_size=args.capture_size)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    recs, planner = [], []
+    m_a = load_min_completion("expert")  # the benchmark's switch ticks
+    specs = [sf.anchor_spec(seed, m_a) for seed in seeds]
+    env.reset(specs[0].seed, specs[0].old)  # as iter_anchors: the planner is built on the first reset
+    planner = Planner(env)
+    recs = []
     try:
-        for seed in tqdm(seeds, desc="anchors", unit="seed"):
-            rec = run_seed(seed, env, hi_env, planner, policy, config)
+        for spec in tqdm(specs, desc="anchors", unit="seed"):
+            rec = run_seed(spec, env, hi_env, planner, policy, config)
             if isinstance(rec, str):
-                tqdm.write(f"seed {seed}: no anchor ({rec})")
+                tqdm.write(f"seed {spec.seed}: no anchor ({rec})")
                 continue
             rec.update(capture_size=args.capture_size, policy=policy.metadata.name)
             recs.append(rec)
