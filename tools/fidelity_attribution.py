@@ -17,10 +17,25 @@ each mix from ``gt`` says how much that part of the synthesis moves the policy:
   dropped), the synthesized background only where the warp leaves a hole;
 - ``synth_warp``: everything synthesized, with the wrist background replaced by that warp
   where it has a pixel (what a synthesizer that prefers the latest wrist view would give);
+- ``holesGT``: everything synthesized, except the pixels of either view that no store
+  covered (the inpainted ones, ``SynthesisStats.holes``), taken from the simulator: what a
+  perfect inpainter would give;
+- ``gt_noise`` / ``gt_shift``: the simulator's observations with a perturbation no one would
+  call a synthesis error: Gaussian pixel noise of sigma 2 (of 255, ``--pixel-sigma``; a
+  generator seeded by the anchor's seed), or both images shifted by one pixel to the right (the first column
+  repeated). How far these move the rollout is the policy's own sensitivity, a floor for
+  any synthesizer;
 - ``gt``: the ground-truth rollout again (must give 0: the rollouts are deterministic).
+
+With ``--flow-noise other`` every variant is rolled out with the benchmark's ``synth``
+noise seed instead, against the same ``gt_a`` reference: ``gt`` is then the benchmark's
+GT-vs-GT floor and ``synth`` its synth-vs-GT divergence, so that ``gt_noise`` / floor is
+the ratio a synthesizer whose only error is imperceptible pixel noise would score.
 
     .venv/bin/python tools/fidelity_attribution.py --policy CKPT --seeds 5,8,13,22 \\
         --variants synth,wristGT,baseGT,reg_bg --out attribution.jsonl
+    .venv/bin/python tools/fidelity_attribution.py --policy CKPT --seeds 0,1,2 \
+        --variants gt,synth,gt_noise --flow-noise other --out ratio.jsonl
 """
 
 from __future__ import annotations
@@ -39,7 +54,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-VARIANTS = ("synth", "wristGT", "baseGT", "stateGT", "reg_arm", "reg_bg", "reg_obj", "reg_warp", "synth_warp", "gt")
+VARIANTS = ("synth", "wristGT", "baseGT", "stateGT", "reg_arm", "reg_bg", "reg_obj", "reg_warp", "synth_warp", "holesGT",
+            "gt_noise", "gt_shift", "gt")
 
 
 def warp_background(frame, labels, synth, q) -> tuple[np.ndarray, np.ndarray]:
@@ -62,7 +78,7 @@ def warp_background(frame, labels, synth, q) -> tuple[np.ndarray, np.ndarray]:
     return lay.rgb, lay.mask
 
 
-def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None):
+def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0, sigma: float = 2.0):
     """The SynthFn of one variant (see the module docstring); ``anchor_wrist``: (CameraFrame,
     SegLabels) of the anchor's wrist camera, for the warp variants."""
     from corevla.synth.exo import OWNER_ARM, OWNER_NONE
@@ -72,6 +88,21 @@ def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None):
         return synth_fn
     if variant == "gt":
         return gt_fn
+    if variant in ("gt_noise", "gt_shift"):
+        rng = np.random.default_rng(seed)
+
+        def perturbed(q, objects, held):
+            g = gt_fn(q, objects, held)
+            images = {}
+            for cam, img in g.images.items():
+                if variant == "gt_noise":
+                    img = np.clip(np.rint(img + rng.normal(0.0, sigma, img.shape)), 0, 255).astype(np.uint8)
+                else:
+                    img = np.concatenate([img[:, :1], img[:, :-1]], axis=1)
+                images[cam] = img
+            return Observation(images=images, state=g.state)
+
+        return perturbed
     if variant in ("reg_warp", "synth_warp"):
 
         def warped(q, objects, held):
@@ -98,6 +129,14 @@ def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None):
             return Observation(images={k: g.images[k] if k == cam else s.images[k] for k in s.images}, state=s.state)
         if variant == "stateGT":
             return Observation(images=s.images, state=g.state)
+        if variant == "holesGT":
+            images = {}
+            for cam, img in s.images.items():
+                img = img.copy()
+                hole = synth.last_stats.holes[cam]
+                img[hole] = g.images[cam][hole]
+                images[cam] = img
+            return Observation(images=images, state=s.state)
         owner = synth.last_stats.owner["wrist"]
         region = {"reg_arm": owner == OWNER_ARM, "reg_bg": owner == OWNER_NONE, "reg_obj": owner >= 0}[variant]
         wrist = g.images["wrist"].copy()
@@ -114,7 +153,12 @@ def main(argv=None) -> None:
     ap.add_argument("--variants", default="synth,wristGT,baseGT,stateGT,reg_arm,reg_bg,reg_obj",
                     help=f"comma-separated, of {', '.join(VARIANTS)}")
     ap.add_argument("--out", type=Path, required=True, help="JSONL to append one line per anchor to")
+    ap.add_argument("--flow-noise", choices=("same", "other"), default="same",
+                    help="the variants' flow-noise seed: the reference's (default) or the benchmark's synth seed")
+    ap.add_argument("--pixel-sigma", type=float, default=2.0, help="gt_noise's Gaussian sigma, in 8-bit levels (default 2)")
     args = ap.parse_args(argv)
+    if not args.pixel_sigma > 0:
+        ap.error(f"--pixel-sigma must be positive, got {args.pixel_sigma}")
     variants = [v for v in args.variants.split(",") if v]
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
@@ -153,34 +197,45 @@ def main(argv=None) -> None:
             emb, objects = a.emb, dict(a.scene.objects)
             gt_fn = rf.gt_observation_fn(env, emb.arm_model, a.q, objects)
             synth_fn = lambda q, o, held: a.synth.observation(q, o, held)  # noqa: E731
-            noise = rf.noise_seeds(spec.seed)["gt_a"]
+            seeds_of = rf.noise_seeds(spec.seed)
+            noise = seeds_of["gt_a" if args.flow_noise == "same" else "synth"]
 
-            def roll(fn):
+            def roll(fn, noise=noise):
                 return imagine(policy, fn, emb.tcp_of, a.q, objects, spec.new.text, emb.half_extents(), config,
                                torch.Generator().manual_seed(noise), held=a.held)
 
             try:
-                ref = roll(gt_fn)
+                ref = roll(gt_fn, seeds_of["gt_a"])
                 res = {}
                 for v in variants:
+                    mixed, holes = _mix(synth_fn, gt_fn, a.synth, v, (a.obs.frames["wrist"], a.labels["wrist"]), spec.seed,
+                                         args.pixel_sigma), []
+
+                    def observe(q, o, held, mixed=mixed, holes=holes):
+                        obs = mixed(q, o, held)
+                        holes.append(a.synth.last_stats.hole_fraction.get("wrist", 0.0))
+                        return obs
+
                     try:
-                        r = roll(_mix(synth_fn, gt_fn, a.synth, v, (a.obs.frames["wrist"], a.labels["wrist"])))
+                        r = roll(observe)
                     except SynthesisError as e:
                         res[v] = f"{type(e).__name__}: {e}"
                         continue
                     d = rf.endpoint_divergence(r, ref, emb.tcp_of)
                     divs[v].append(d)
-                    res[v] = dict(div_cm=round(d * 100, 2), steps=len(r.q) - 1, stop=r.stop)
+                    res[v] = dict(div_cm=round(d * 100, 2), steps=len(r.q) - 1, stop=r.stop,
+                                  wrist_holes=round(float(np.mean(holes)), 4) if not v.startswith("gt") else None)
             finally:
                 a.synth.close()
-            rec = dict(seed=seed, pair=spec.task, timing=spec.timing, held=a.held, gt_steps=len(ref.q) - 1,
+            rec = dict(seed=seed, pair=spec.task, timing=spec.timing, held=a.held, flow_noise=args.flow_noise,
+                       pixel_sigma=args.pixel_sigma if "gt_noise" in variants else None, gt_steps=len(ref.q) - 1,
                        gt_stop=ref.stop, variants=res, wall_s=round(time.perf_counter() - t0, 1), policy=policy.metadata.name)
             print(json.dumps(rec), flush=True)
             with args.out.open("a") as f:
                 f.write(json.dumps(rec) + "\n")
     finally:
         env.close()
-    print("endpoint divergence from the GT rollout, same noise seed (cm):")
+    print(f"endpoint divergence from the GT rollout, {args.flow_noise} flow-noise seed (cm):")
     for v, d in divs.items():
         if d:
             print(f"  {v:8s} n={len(d):3d} median {np.median(d) * 100:6.2f} mean {np.mean(d) * 100:6.2f}")

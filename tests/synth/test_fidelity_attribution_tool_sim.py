@@ -17,19 +17,48 @@ TOOL = str(ROOT / "tools" / "fidelity_attribution.py")
 def test_attribution_replays_gt_exactly_and_records_each_variant(tmp_path):
     out = tmp_path / "attr.jsonl"
     run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1",
-                          "--variants", "gt,synth,reg_bg,synth_warp", "--out", str(out)], capture_output=True, text=True, timeout=600)
+                          "--variants", "gt,synth,reg_bg,synth_warp,holesGT,gt_noise,gt_shift", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     rec = json.loads(out.read_text().splitlines()[0])
-    assert rec["seed"] == 1 and set(rec["variants"]) == {"gt", "synth", "reg_bg", "synth_warp"}
-    assert rec["variants"]["gt"]["div_cm"] == 0.0  # the same noise seed on GT renders replays the reference
-    for v in ("synth", "reg_bg", "synth_warp"):
-        assert isinstance(rec["variants"][v], str) or rec["variants"][v]["div_cm"] >= 0.0
+    variants = rec["variants"]
+    assert rec["seed"] == 1 and set(variants) == {"gt", "synth", "reg_bg", "synth_warp", "holesGT", "gt_noise", "gt_shift"}
+    assert variants["gt"]["div_cm"] == 0.0  # the same noise seed on GT renders replays the reference
+    for v in ("synth", "reg_bg", "synth_warp", "holesGT"):
+        assert isinstance(variants[v], str) or (variants[v]["div_cm"] >= 0.0 and 0.0 <= variants[v]["wrist_holes"] <= 0.5)
+    # perturbed GT renders: no synthesis, so no holes
+    for v in ("gt_noise", "gt_shift"):
+        assert variants[v]["wrist_holes"] is None and variants[v]["div_cm"] >= 0.0
 
 
 def test_attribution_rejects_an_unknown_variant(tmp_path):
     run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1",
                           "--variants", "synth,wrist", "--out", str(tmp_path / "a.jsonl")], capture_output=True, text=True)
     assert run.returncode != 0 and "unknown variants ['wrist']" in run.stderr
+    run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1", "--variants", "gt_noise",
+                          "--pixel-sigma", "0", "--out", str(tmp_path / "a.jsonl")], capture_output=True, text=True)
+    assert run.returncode != 0 and "--pixel-sigma must be positive, got 0.0" in run.stderr
+    assert not (tmp_path / "a.jsonl").exists()
+
+
+def test_perturbed_gt_variants(load_tool):
+    """gt_noise adds seeded sigma-2 noise (the same seed, the same bytes); gt_shift moves every
+    image one pixel right, repeating the first column; the state is the simulator's."""
+    from corevla.types import Observation
+
+    tool = load_tool("fidelity_attribution")
+    img = (np.arange(6 * 7 * 3).reshape(6, 7, 3) * 2).astype(np.uint8)
+    state = np.arange(7.0)
+    gt = lambda q, objects, held: Observation(images={"base": img, "wrist": img}, state=state)  # noqa: E731
+    a, b, c = (tool._mix(None, gt, None, "gt_noise", seed=s)(None, {}, None) for s in (3, 3, 4))
+    for cam in ("base", "wrist"):
+        d = np.abs(a.images[cam].astype(int) - img)
+        assert 0.5 < d.mean() < 3.0 and d.max() <= 12
+        assert a.images[cam].tobytes() == b.images[cam].tobytes() != c.images[cam].tobytes()
+    assert a.images["base"].tobytes() != a.images["wrist"].tobytes()  # each image draws its own noise
+    s = tool._mix(None, gt, None, "gt_shift")(None, {}, None)
+    assert np.array_equal(s.images["wrist"][:, 1:], img[:, :-1]) and np.array_equal(s.images["wrist"][:, 0], img[:, 0])
+    assert s.images["wrist"].shape == img.shape and np.array_equal(s.state, state)
 
 
 def test_warp_of_the_anchor_wrist_frame(load_benchmark, load_tool):

@@ -216,3 +216,41 @@ def test_wrist_anchor_layer_keeps_the_real_wrist_frame_colours(toy, arm_model):
     on, off = _l1(out[True][0], anchor["hand"].rgb, bg), _l1(out[False][0], anchor["hand"].rgb, bg)
     assert on < 0.5 * off and on < 5.0
     assert _l1(out[True][1], gt_near["hand"].rgb) < 0.8 * _l1(out[False][1], gt_near["hand"].rgb)  # 6.6 vs 13.6
+
+
+def test_stats_name_the_inpainted_pixels(toy, arm_model):
+    """``last_stats.holes`` is exactly the mask each view handed the inpainter, and its mean
+    is the reported hole fraction (what tools/fidelity_attribution.py's holesGT replaces)."""
+    from corevla.synth.inpaint import Inpainter
+
+    class Magenta(Inpainter):
+        def __call__(self, rgb, hole):
+            self.seen.append(hole.copy())
+            out = rgb.copy()
+            out[hole] = (255, 0, 255)
+            return out
+
+    scene, poses = toy
+    paint = Magenta()
+    paint.seen = []
+    syn = Synthesizer(["cube", "block"], ["base"], {"hand": EgoCamera(HAND, KW, RES, RES)}, arm=arm_model,
+                      inpainter=paint, max_hole_fraction=1.0)
+    try:
+        kx, cx = exo_camera(RES)
+        lab = scene.labels()
+        syn.capture({"hand": scene.render(Q0, poses, KW, arm_model.camera_pose(Q0, HAND), RES, RES)}, {"hand": lab}, poses)
+        syn.flush()
+        syn.set_anchor({"base": scene.render(Q0, poses, kx, cx, RES, RES)}, {"base": lab}, Q0, poses)
+        out = syn.synthesize(Q1, poses)  # the arm moved: the base view's old arm pixels were never seen
+    finally:
+        syn.close()
+    stats = syn.last_stats
+    assert set(stats.holes) == {"base", "hand"} and len(paint.seen) == 2
+    for cam, seen in zip(["base", "hand"], paint.seen):
+        hole = stats.holes[cam]
+        assert hole.dtype == bool and hole.shape == (RES, RES)
+        assert np.array_equal(hole, seen)
+        assert stats.hole_fraction[cam] == pytest.approx(hole.mean())
+        assert (out[cam][hole] == (255, 0, 255)).all()
+    # one wrist capture at Q0 leaves part of the wrist view at Q1 and of the base view's arm region unseen
+    assert stats.holes["hand"].any() and stats.holes["base"].any()

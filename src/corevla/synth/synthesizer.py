@@ -62,6 +62,8 @@ class SynthesisStats:
     # camera -> [H,W] int16 synthesized silhouettes: index into ``Synthesizer.objects``,
     # -2 arm, -1 anything else (corevla.synth.exo.OWNER_*)
     owner: dict[str, np.ndarray] = field(default_factory=dict)
+    # camera -> [H,W] bool: the pixels no store covered, filled by the inpainter
+    holes: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def _as_matrix(p) -> np.ndarray:
@@ -239,7 +241,7 @@ class Synthesizer:
                 img, dbg = synthesize_exo(anchor, self.stores, self.background, poses, displaced, arm, self.inpainter)
                 out[cam] = img
                 stats.hole_fraction[cam], stats.backend[cam] = float(dbg.holes.mean()), dbg.backend
-                stats.owner[cam] = dbg.owner
+                stats.owner[cam], stats.holes[cam] = dbg.owner, dbg.holes
             for cam, ec in self.ego_cameras.items():
                 c2w = self.arm_model.camera_pose(q, ec.mount)
                 arm = self.arm.render(q, ec.intrinsic, c2w, ec.height, ec.width)
@@ -249,7 +251,7 @@ class Synthesizer:
                 )
                 out[cam] = img
                 stats.hole_fraction[cam], stats.backend[cam] = float(dbg.holes.mean()), dbg.backend
-                stats.owner[cam] = dbg.owner
+                stats.owner[cam], stats.holes[cam] = dbg.owner, dbg.holes
         self.last_stats = stats
         bad = {c: round(v, 3) for c, v in stats.hole_fraction.items() if v > self.max_hole_fraction}
         if bad:
