@@ -21,8 +21,8 @@ each mix from ``gt`` says how much that part of the synthesis moves the policy:
   covered (the inpainted ones, ``SynthesisStats.holes``), taken from the simulator: what a
   perfect inpainter would give;
 - ``gt_noise`` / ``gt_shift``: the simulator's observations with a perturbation no one would
-  call a synthesis error: Gaussian pixel noise of sigma 2 (of 255, ``--pixel-sigma``; a
-  generator seeded by the anchor's seed), or both images shifted by one pixel to the right (the first column
+  call a synthesis error: Gaussian pixel noise of sigma 2 of 255 (``gt_noise:S`` for sigma
+  S; a generator seeded by the anchor's seed), or both images shifted by one pixel to the right (the first column
   repeated). How far these move the rollout is the policy's own sensitivity, a floor for
   any synthesizer;
 - ``gt``: the ground-truth rollout again (must give 0: the rollouts are deterministic).
@@ -34,8 +34,11 @@ the ratio a synthesizer whose only error is imperceptible pixel noise would scor
 
     .venv/bin/python tools/fidelity_attribution.py --policy CKPT --seeds 5,8,13,22 \\
         --variants synth,wristGT,baseGT,reg_bg --out attribution.jsonl
-    .venv/bin/python tools/fidelity_attribution.py --policy CKPT --seeds 0,1,2 \
+    .venv/bin/python tools/fidelity_attribution.py --policy CKPT --seeds 0,1,2 \\
         --variants gt,synth,gt_noise --flow-noise other --out ratio.jsonl
+    .venv/bin/python tools/fidelity_attribution.py --policy CKPT --seeds 0,1,2 \\
+        --variants synth,gt_noise:0.5,gt_noise:2,gt_noise:8 --out sigma.jsonl
+    .venv/bin/python tools/fidelity_attribution.py --summarize --out sigma.jsonl --plot sigma.png
 """
 
 from __future__ import annotations
@@ -78,7 +81,22 @@ def warp_background(frame, labels, synth, q) -> tuple[np.ndarray, np.ndarray]:
     return lay.rgb, lay.mask
 
 
-def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0, sigma: float = 2.0):
+def noise_sigma(variant: str) -> float | None:
+    """The pixel-noise sigma of a ``gt_noise[:S]`` variant (None for any other variant)."""
+    if variant == "gt_noise":
+        return 2.0
+    if not variant.startswith("gt_noise:"):
+        return None
+    try:
+        sigma = float(variant.split(":", 1)[1])
+    except ValueError:
+        sigma = float("nan")
+    if not sigma > 0 or not np.isfinite(sigma):
+        raise ValueError(f"{variant}: the sigma after 'gt_noise:' must be a positive number of 8-bit levels")
+    return sigma
+
+
+def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0):
     """The SynthFn of one variant (see the module docstring); ``anchor_wrist``: (CameraFrame,
     SegLabels) of the anchor's wrist camera, for the warp variants."""
     from corevla.synth.exo import OWNER_ARM, OWNER_NONE
@@ -88,14 +106,15 @@ def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0,
         return synth_fn
     if variant == "gt":
         return gt_fn
-    if variant in ("gt_noise", "gt_shift"):
+    sigma = noise_sigma(variant)
+    if sigma is not None or variant == "gt_shift":
         rng = np.random.default_rng(seed)
 
         def perturbed(q, objects, held):
             g = gt_fn(q, objects, held)
             images = {}
             for cam, img in g.images.items():
-                if variant == "gt_noise":
+                if sigma is not None:
                     img = np.clip(np.rint(img + rng.normal(0.0, sigma, img.shape)), 0, 255).astype(np.uint8)
                 else:
                     img = np.concatenate([img[:, :1], img[:, :-1]], axis=1)
@@ -146,27 +165,126 @@ def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0,
     return fn
 
 
+def summarize(recs: list[dict]) -> str:
+    """Per variant, the median / mean / p90 divergence over every anchor it rolled out; then,
+    over the anchors every variant rolled out (a SynthesisError drops an anchor), the same
+    split by whether a cube is held, each variant against the first one paired (smaller,
+    larger, Wilcoxon signed-rank), and with ``gt`` under ``--flow-noise other``, each
+    variant's median over that floor's median."""
+    if not recs:
+        return "no records"
+    variants = list(recs[0]["variants"])
+    noise = {r.get("flow_noise", "same") for r in recs}
+    lines = [f"{len(recs)} anchors; endpoint divergence from the GT rollout (cm), flow-noise seed: {'/'.join(sorted(noise))}"]
+    for v in variants:
+        d = np.array([r["variants"][v]["div_cm"] for r in recs if isinstance(r["variants"].get(v), dict)])
+        if len(d):
+            lines.append(f"  {v:10s} n={len(d):3d} median {np.median(d):6.2f} mean {d.mean():6.2f} "
+                         f"p90 {np.percentile(d, 90):6.2f}")
+    common = [r for r in recs if all(isinstance(r["variants"].get(v), dict) for v in variants)]
+    if not common:
+        return "\n".join(lines)
+    lines.append(f"over the {len(common)} anchors every variant rolled out:")
+    for tag, sub in (("all", common), ("cube held", [r for r in common if r["held"]]),
+                     ("none held", [r for r in common if not r["held"]])):
+        if sub:
+            med = "  ".join(f"{v} {np.median([r['variants'][v]['div_cm'] for r in sub]):.2f}" for v in variants)
+            lines.append(f"  {tag:9s} n={len(sub):3d} medians: {med}")
+    first = np.array([r["variants"][variants[0]]["div_cm"] for r in common])
+    for v in variants[1:]:
+        d = np.array([r["variants"][v]["div_cm"] for r in common])
+        line = f"  {v} against {variants[0]}: smaller in {int((d < first).sum())}, larger in {int((d > first).sum())}"
+        if len(d) >= 6 and np.any(d != first):
+            from scipy.stats import wilcoxon
+
+            line += f", Wilcoxon p = {wilcoxon(first, d).pvalue:.3f}"
+        lines.append(line)
+    if "gt" in variants and noise == {"other"}:
+        floor = np.median([r["variants"]["gt"]["div_cm"] for r in common])
+        ratios = "  ".join(f"{v} {np.median([r['variants'][v]['div_cm'] for r in common]) / floor:.2f}"
+                           for v in variants if v != "gt")
+        lines.append(f"  median / the GT-vs-GT floor ({floor:.2f} cm): {ratios}")
+    return "\n".join(lines)
+
+
+def plot_sensitivity(recs: list[dict], path: Path) -> Path:
+    """Median divergence of the ``gt_noise[:S]`` variants against sigma S, over the anchors
+    every variant rolled out, each other variant's median as a horizontal line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = list(recs[0]["variants"]) if recs else []
+    noisy = sorted((noise_sigma(v), v) for v in variants if noise_sigma(v) is not None)
+    if not noisy:
+        raise ValueError("--plot needs records with gt_noise or gt_noise:S variants")
+    common = [r for r in recs if all(isinstance(r["variants"].get(v), dict) for v in variants)]
+    if not common:
+        raise ValueError("no anchor has a rollout of every variant: nothing to plot")
+
+    def med(v):
+        return float(np.median([r["variants"][v]["div_cm"] for r in common]))
+
+    fig, ax = plt.subplots(figsize=(5.6, 3.8))
+    ax.plot([s for s, _ in noisy], [med(v) for _, v in noisy], "o-", color="tab:blue",
+            label="GT renders + Gaussian pixel noise")
+    for i, v in enumerate(v for v in variants if noise_sigma(v) is None):
+        ax.axhline(med(v), color=f"C{i + 1}", ls="--", lw=1.2, label=f"{v}: {med(v):.2f} cm")
+    ax.set_xscale("log", base=2)
+    ax.set_xticks([s for s, _ in noisy], [f"{s:g}" for s, _ in noisy])
+    ax.set_xlabel("pixel-noise sigma (8-bit levels)")
+    ax.set_ylabel("median endpoint divergence (cm)")
+    ax.set_ylim(0, None)
+    ax.set_title(f"{len(common)} anchors, flow noise {common[0].get('flow_noise', 'same')} as the GT rollout's", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", required=True, help="minivla checkpoint folder or registered name")
-    ap.add_argument("--seeds", required=True, help="comma-separated benchmark seeds")
+    ap.add_argument("--policy", help="minivla checkpoint folder or registered name")
+    ap.add_argument("--seeds", help="comma-separated benchmark seeds")
     ap.add_argument("--variants", default="synth,wristGT,baseGT,stateGT,reg_arm,reg_bg,reg_obj",
-                    help=f"comma-separated, of {', '.join(VARIANTS)}")
+                    help=f"comma-separated, of {', '.join(VARIANTS)}, or gt_noise:S (sigma S)")
     ap.add_argument("--out", type=Path, required=True, help="JSONL to append one line per anchor to")
     ap.add_argument("--flow-noise", choices=("same", "other"), default="same",
                     help="the variants' flow-noise seed: the reference's (default) or the benchmark's synth seed")
-    ap.add_argument("--pixel-sigma", type=float, default=2.0, help="gt_noise's Gaussian sigma, in 8-bit levels (default 2)")
+    ap.add_argument("--summarize", action="store_true", help="only print the summary of the records in --out")
+    ap.add_argument("--plot", type=Path, default=None,
+                    help="with --summarize: a PNG of divergence against the gt_noise:S variants' sigma")
     args = ap.parse_args(argv)
-    if not args.pixel_sigma > 0:
-        ap.error(f"--pixel-sigma must be positive, got {args.pixel_sigma}")
+    if args.summarize:
+        if not args.out.is_file():
+            ap.error(f"--summarize reads --out, and {args.out} is not a file")
+        recs = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]
+        print(summarize(recs))
+        if args.plot:
+            try:
+                print(f"wrote {plot_sensitivity(recs, args.plot)}")
+            except ValueError as e:
+                ap.error(str(e))
+        return
+    if not args.policy or not args.seeds:
+        ap.error("--policy and --seeds are required (unless --summarize)")
     variants = [v for v in args.variants.split(",") if v]
-    bad = [v for v in variants if v not in VARIANTS]
+    bad = [v for v in variants if v not in VARIANTS and not v.startswith("gt_noise:")]
     if bad:
-        ap.error(f"unknown variants {bad}; choose from {', '.join(VARIANTS)}")
+        ap.error(f"unknown variants {bad}; choose from {', '.join(VARIANTS)}, or gt_noise:S for pixel noise of sigma S")
+    try:
+        [noise_sigma(v) for v in variants]
+    except ValueError as e:
+        ap.error(str(e))
     seeds = [int(s) for s in args.seeds.split(",") if s]
+    if not seeds:
+        ap.error("--seeds names no seed")
 
     import cv2
     import torch
+    from tqdm import tqdm
 
     import bench_rollout_fidelity as rf
     import bench_synth_fidelity as sf
@@ -181,9 +299,9 @@ def main(argv=None) -> None:
     config = dataclasses.replace(CoReConfig(), rollout_wall_s=float("inf"))
     env = LangSwitchEnv(camera_size=policy.metadata.image_size[0])
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    divs: dict[str, list[float]] = {v: [] for v in variants}
+    recs: list[dict] = []
     try:
-        for seed in seeds:
+        for seed in tqdm(seeds, desc="anchors", unit="seed", file=sys.stderr):
             _, spec, a, _ = next(iter(sf.iter_anchors(env, seed, set(), capture_every=policy.metadata.executed_steps)))
             if isinstance(a, str):
                 print(f"seed {seed}: no valid anchor ({a})")
@@ -208,8 +326,7 @@ def main(argv=None) -> None:
                 ref = roll(gt_fn, seeds_of["gt_a"])
                 res = {}
                 for v in variants:
-                    mixed, holes = _mix(synth_fn, gt_fn, a.synth, v, (a.obs.frames["wrist"], a.labels["wrist"]), spec.seed,
-                                         args.pixel_sigma), []
+                    mixed, holes = _mix(synth_fn, gt_fn, a.synth, v, (a.obs.frames["wrist"], a.labels["wrist"]), spec.seed), []
 
                     def observe(q, o, held, mixed=mixed, holes=holes):
                         obs = mixed(q, o, held)
@@ -222,23 +339,20 @@ def main(argv=None) -> None:
                         res[v] = f"{type(e).__name__}: {e}"
                         continue
                     d = rf.endpoint_divergence(r, ref, emb.tcp_of)
-                    divs[v].append(d)
                     res[v] = dict(div_cm=round(d * 100, 2), steps=len(r.q) - 1, stop=r.stop,
                                   wrist_holes=round(float(np.mean(holes)), 4) if not v.startswith("gt") else None)
             finally:
                 a.synth.close()
             rec = dict(seed=seed, pair=spec.task, timing=spec.timing, held=a.held, flow_noise=args.flow_noise,
-                       pixel_sigma=args.pixel_sigma if "gt_noise" in variants else None, gt_steps=len(ref.q) - 1,
-                       gt_stop=ref.stop, variants=res, wall_s=round(time.perf_counter() - t0, 1), policy=policy.metadata.name)
+                       gt_steps=len(ref.q) - 1, gt_stop=ref.stop, variants=res, wall_s=round(time.perf_counter() - t0, 1),
+                       policy=policy.metadata.name)
+            recs.append(rec)
             print(json.dumps(rec), flush=True)
             with args.out.open("a") as f:
                 f.write(json.dumps(rec) + "\n")
     finally:
         env.close()
-    print(f"endpoint divergence from the GT rollout, {args.flow_noise} flow-noise seed (cm):")
-    for v, d in divs.items():
-        if d:
-            print(f"  {v:8s} n={len(d):3d} median {np.median(d) * 100:6.2f} mean {np.mean(d) * 100:6.2f}")
+    print(summarize(recs))
 
 
 if __name__ == "__main__":

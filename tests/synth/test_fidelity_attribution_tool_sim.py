@@ -35,9 +35,9 @@ def test_attribution_rejects_an_unknown_variant(tmp_path):
     run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1",
                           "--variants", "synth,wrist", "--out", str(tmp_path / "a.jsonl")], capture_output=True, text=True)
     assert run.returncode != 0 and "unknown variants ['wrist']" in run.stderr
-    run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1", "--variants", "gt_noise",
-                          "--pixel-sigma", "0", "--out", str(tmp_path / "a.jsonl")], capture_output=True, text=True)
-    assert run.returncode != 0 and "--pixel-sigma must be positive, got 0.0" in run.stderr
+    run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1", "--variants", "gt_noise:0",
+                          "--out", str(tmp_path / "a.jsonl")], capture_output=True, text=True)
+    assert run.returncode != 0 and "gt_noise:0: the sigma after 'gt_noise:' must be a positive number" in run.stderr
     assert not (tmp_path / "a.jsonl").exists()
 
 
@@ -51,10 +51,12 @@ def test_perturbed_gt_variants(load_tool):
     state = np.arange(7.0)
     gt = lambda q, objects, held: Observation(images={"base": img, "wrist": img}, state=state)  # noqa: E731
     a, b, c = (tool._mix(None, gt, None, "gt_noise", seed=s)(None, {}, None) for s in (3, 3, 4))
+    big = tool._mix(None, gt, None, "gt_noise:8", seed=3)(None, {}, None)
     for cam in ("base", "wrist"):
         d = np.abs(a.images[cam].astype(int) - img)
         assert 0.5 < d.mean() < 3.0 and d.max() <= 12
         assert a.images[cam].tobytes() == b.images[cam].tobytes() != c.images[cam].tobytes()
+        assert 3 * d.mean() < np.abs(big.images[cam].astype(int) - img).mean() < 5 * d.mean()  # sigma 8 against 2
     assert a.images["base"].tobytes() != a.images["wrist"].tobytes()  # each image draws its own noise
     s = tool._mix(None, gt, None, "gt_shift")(None, {}, None)
     assert np.array_equal(s.images["wrist"][:, 1:], img[:, :-1]) and np.array_equal(s.images["wrist"][:, 0], img[:, 0])
@@ -84,3 +86,36 @@ def test_warp_of_the_anchor_wrist_frame(load_benchmark, load_tool):
         a.synth.close()
     finally:
         env.close()
+
+
+def test_summary_pairs_the_variants_and_divides_by_the_floor(tmp_path):
+    """--summarize: anchors every variant rolled out are paired against the first variant, and
+    under --flow-noise other each median is divided by the gt (GT-vs-GT) median."""
+    def rec(seed, held, synth, noise, gt):
+        return {"seed": seed, "held": held, "flow_noise": "other",
+                "variants": {"synth": synth if isinstance(synth, str) else {"div_cm": synth},
+                             "gt_noise": {"div_cm": noise}, "gt": {"div_cm": gt}}}
+
+    recs = [rec(0, None, 2.0, 1.0, 1.0), rec(1, "red", 4.0, 3.0, 2.0), rec(2, None, 1.0, 2.0, 0.5),
+            rec(3, None, "SynthesisError: too many holes", 9.0, 9.0)]
+    out = tmp_path / "r.jsonl"
+    out.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    png = tmp_path / "sigma.png"
+    run = subprocess.run([sys.executable, TOOL, "--summarize", "--out", str(out), "--plot", str(png)],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    text = run.stdout
+    assert "4 anchors" in text and "synth      n=  3 median   2.00" in text and "gt_noise   n=  4 median   2.50" in text
+    assert "over the 3 anchors every variant rolled out" in text
+    assert "cube held n=  1 medians: synth 4.00  gt_noise 3.00  gt 2.00" in text
+    assert "gt_noise against synth: smaller in 2, larger in 1" in text
+    assert "median / the GT-vs-GT floor (1.00 cm): synth 2.00  gt_noise 2.00" in text
+    run = subprocess.run([sys.executable, TOOL, "--summarize", "--out", str(tmp_path / "none.jsonl")],
+                         capture_output=True, text=True)
+    assert run.returncode != 0 and "is not a file" in run.stderr
+    no_noise = tmp_path / "no_noise.jsonl"
+    no_noise.write_text(json.dumps({"seed": 0, "held": None, "variants": {"synth": {"div_cm": 1.0}}}) + "\n")
+    run = subprocess.run([sys.executable, TOOL, "--summarize", "--out", str(no_noise), "--plot", str(tmp_path / "x.png")],
+                         capture_output=True, text=True)
+    assert run.returncode != 0 and "--plot needs records with gt_noise" in run.stderr
