@@ -142,7 +142,7 @@ def gt_observation_fn(env, arm_model, q_anchor: np.ndarray, anchor_objects: dict
         if held is not None:
             poses[held] = sf.held_pose(arm_model, q, q_anchor, anchor_m[held])
         frames = sf.set_and_render(env, arm_model, q, poses)
-        return Observation(images={k: f.rgb for k, f in frames.items()}, state=env.proprio())
+        return Observation(images={k: f.rgb for k, f in frames.items()}, state=env.proprio(), frames=frames)
 
     return fn
 

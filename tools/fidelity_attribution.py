@@ -12,6 +12,10 @@ each mix from ``gt`` says how much that part of the synthesis moves the policy:
 - ``reg_arm`` / ``reg_bg`` / ``reg_obj``: the simulator's images and state, except one
   region of the wrist view (by the synthesizer's owner map: arm, background, objects)
   taken from the synthesized view;
+- ``reg_bg_both`` / ``reg_mismatch``: as ``reg_bg``, but the wrist region is split by the
+  simulator's segmentation too: the table where both the synthesized and the GT view show
+  background (its texture), or the pixels whose owner (arm, object, background) the two
+  views disagree on (silhouette errors: a held cube drawn off its place, say);
 - ``reg_warp``: as ``reg_bg``, but the background region is the anchor's real wrist frame
   forward-warped by its own depth to the imagined camera pose (its arm and object pixels
   dropped), the synthesized background only where the warp leaves a hole;
@@ -57,8 +61,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-VARIANTS = ("synth", "wristGT", "baseGT", "stateGT", "reg_arm", "reg_bg", "reg_obj", "reg_warp", "synth_warp", "holesGT",
-            "gt_noise", "gt_shift", "gt")
+VARIANTS = ("synth", "wristGT", "baseGT", "stateGT", "reg_arm", "reg_bg", "reg_obj", "reg_bg_both", "reg_mismatch",
+            "reg_warp", "synth_warp", "holesGT", "gt_noise", "gt_shift", "gt")
 
 
 def warp_background(frame, labels, synth, q) -> tuple[np.ndarray, np.ndarray]:
@@ -94,6 +98,19 @@ def noise_sigma(variant: str) -> float | None:
     if not sigma > 0 or not np.isfinite(sigma):
         raise ValueError(f"{variant}: the sigma after 'gt_noise:' must be a positive number of 8-bit levels")
     return sigma
+
+
+def owner_map(frame, labels, objects: list[str]) -> np.ndarray:
+    """[H,W] int16 owner of each pixel of a simulator frame, in the synthesizer's convention
+    (``SynthesisStats.owner``): the index into ``objects``, OWNER_ARM or OWNER_NONE."""
+    from corevla.synth.exo import OWNER_ARM, OWNER_NONE
+
+    seg = np.asarray(frame.segmentation)
+    owner = np.full(seg.shape, OWNER_NONE, np.int16)
+    owner[np.isin(seg, np.fromiter(labels.arm_ids, np.int64))] = OWNER_ARM
+    for i, name in enumerate(objects):
+        owner[seg == labels.object_ids[name]] = i
+    return owner
 
 
 def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0):
@@ -157,7 +174,11 @@ def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0)
                 images[cam] = img
             return Observation(images=images, state=s.state)
         owner = synth.last_stats.owner["wrist"]
-        region = {"reg_arm": owner == OWNER_ARM, "reg_bg": owner == OWNER_NONE, "reg_obj": owner >= 0}[variant]
+        if variant in ("reg_bg_both", "reg_mismatch"):
+            gt_owner = owner_map(g.frames["wrist"], anchor_wrist[1], synth.objects)
+            region = (owner == OWNER_NONE) & (gt_owner == OWNER_NONE) if variant == "reg_bg_both" else owner != gt_owner
+        else:
+            region = {"reg_arm": owner == OWNER_ARM, "reg_bg": owner == OWNER_NONE, "reg_obj": owner >= 0}[variant]
         wrist = g.images["wrist"].copy()
         wrist[region] = s.images["wrist"][region]
         return Observation(images={**g.images, "wrist": wrist}, state=g.state)
@@ -179,7 +200,7 @@ def summarize(recs: list[dict]) -> str:
     for v in variants:
         d = np.array([r["variants"][v]["div_cm"] for r in recs if isinstance(r["variants"].get(v), dict)])
         if len(d):
-            lines.append(f"  {v:10s} n={len(d):3d} median {np.median(d):6.2f} mean {d.mean():6.2f} "
+            lines.append(f"  {v:12s} n={len(d):3d} median {np.median(d):6.2f} mean {d.mean():6.2f} "
                          f"p90 {np.percentile(d, 90):6.2f}")
     common = [r for r in recs if all(isinstance(r["variants"].get(v), dict) for v in variants)]
     if not common:

@@ -17,14 +17,16 @@ TOOL = str(ROOT / "tools" / "fidelity_attribution.py")
 def test_attribution_replays_gt_exactly_and_records_each_variant(tmp_path):
     out = tmp_path / "attr.jsonl"
     run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1",
-                          "--variants", "gt,synth,reg_bg,synth_warp,holesGT,gt_noise,gt_shift", "--out", str(out)],
+                          "--variants", "gt,synth,reg_bg,reg_bg_both,reg_mismatch,synth_warp,holesGT,gt_noise,gt_shift",
+                          "--out", str(out)],
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     rec = json.loads(out.read_text().splitlines()[0])
     variants = rec["variants"]
-    assert rec["seed"] == 1 and set(variants) == {"gt", "synth", "reg_bg", "synth_warp", "holesGT", "gt_noise", "gt_shift"}
+    assert rec["seed"] == 1 and set(variants) == {"gt", "synth", "reg_bg", "reg_bg_both", "reg_mismatch", "synth_warp", "holesGT",
+                                                  "gt_noise", "gt_shift"}
     assert variants["gt"]["div_cm"] == 0.0  # the same noise seed on GT renders replays the reference
-    for v in ("synth", "reg_bg", "synth_warp", "holesGT"):
+    for v in ("synth", "reg_bg", "reg_bg_both", "reg_mismatch", "synth_warp", "holesGT"):
         assert isinstance(variants[v], str) or (variants[v]["div_cm"] >= 0.0 and 0.0 <= variants[v]["wrist_holes"] <= 0.5)
     # perturbed GT renders: no synthesis, so no holes
     for v in ("gt_noise", "gt_shift"):
@@ -61,6 +63,21 @@ def test_perturbed_gt_variants(load_tool):
     s = tool._mix(None, gt, None, "gt_shift")(None, {}, None)
     assert np.array_equal(s.images["wrist"][:, 1:], img[:, :-1]) and np.array_equal(s.images["wrist"][:, 0], img[:, 0])
     assert s.images["wrist"].shape == img.shape and np.array_equal(s.state, state)
+
+
+def test_owner_map_follows_the_synthesizer_convention(load_tool):
+    from corevla.synth.exo import OWNER_ARM, OWNER_NONE
+    from corevla.synth.voxels import SegLabels
+    from corevla.types import CameraFrame
+
+    tool = load_tool("fidelity_attribution")
+    seg = np.array([[0, 7, 8], [3, 4, 9]], np.int32)
+    frame = CameraFrame(rgb=np.zeros((2, 3, 3), np.uint8), depth=np.ones((2, 3), np.float32), segmentation=seg,
+                        intrinsic=np.eye(3), cam2world=np.eye(4))
+    labels = SegLabels(frozenset({7, 8}), {"red": 4, "blue": 3})
+    owner = tool.owner_map(frame, labels, ["red", "blue"])
+    assert owner.dtype == np.int16
+    assert owner.tolist() == [[OWNER_NONE, OWNER_ARM, OWNER_ARM], [1, 0, OWNER_NONE]]
 
 
 def test_warp_of_the_anchor_wrist_frame(load_benchmark, load_tool):
@@ -106,7 +123,7 @@ def test_summary_pairs_the_variants_and_divides_by_the_floor(tmp_path):
     assert run.returncode == 0, run.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     text = run.stdout
-    assert "4 anchors" in text and "synth      n=  3 median   2.00" in text and "gt_noise   n=  4 median   2.50" in text
+    assert "4 anchors" in text and "synth        n=  3 median   2.00" in text and "gt_noise     n=  4 median   2.50" in text
     assert "over the 3 anchors every variant rolled out" in text
     assert "cube held n=  1 medians: synth 4.00  gt_noise 3.00  gt 2.00" in text
     assert "gt_noise against synth: smaller in 2, larger in 1" in text
