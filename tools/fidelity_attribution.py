@@ -16,6 +16,9 @@ each mix from ``gt`` says how much that part of the synthesis moves the policy:
   simulator's segmentation too: the table where both the synthesized and the GT view show
   background (its texture), or the pixels whose owner (arm, object, background) the two
   views disagree on (silhouette errors: a held cube drawn off its place, say);
+- ``reg_fixture`` / ``reg_table``: ``reg_bg_both`` split once more by the simulator's
+  segmentation: the bins and target markers (kinematic fixtures, part of the background
+  store), or everything else there (the table and the floor);
 - ``reg_warp``: as ``reg_bg``, but the background region is the anchor's real wrist frame
   forward-warped by its own depth to the imagined camera pose (its arm and object pixels
   dropped), the synthesized background only where the warp leaves a hole;
@@ -62,7 +65,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 VARIANTS = ("synth", "wristGT", "baseGT", "stateGT", "reg_arm", "reg_bg", "reg_obj", "reg_bg_both", "reg_mismatch",
-            "reg_warp", "synth_warp", "holesGT", "gt_noise", "gt_shift", "gt")
+            "reg_fixture", "reg_table", "reg_warp", "synth_warp", "holesGT", "gt_noise", "gt_shift", "gt")
 
 
 def warp_background(frame, labels, synth, q) -> tuple[np.ndarray, np.ndarray]:
@@ -113,9 +116,10 @@ def owner_map(frame, labels, objects: list[str]) -> np.ndarray:
     return owner
 
 
-def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0):
+def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0, fixture_ids=()):
     """The SynthFn of one variant (see the module docstring); ``anchor_wrist``: (CameraFrame,
-    SegLabels) of the anchor's wrist camera, for the warp variants."""
+    SegLabels) of the anchor's wrist camera, for the warp and segmentation variants;
+    ``fixture_ids``: the segmentation ids of the bins and markers."""
     from corevla.synth.exo import OWNER_ARM, OWNER_NONE
     from corevla.types import Observation
 
@@ -174,9 +178,12 @@ def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0)
                 images[cam] = img
             return Observation(images=images, state=s.state)
         owner = synth.last_stats.owner["wrist"]
-        if variant in ("reg_bg_both", "reg_mismatch"):
+        if variant in ("reg_bg_both", "reg_mismatch", "reg_fixture", "reg_table"):
             gt_owner = owner_map(g.frames["wrist"], anchor_wrist[1], synth.objects)
-            region = (owner == OWNER_NONE) & (gt_owner == OWNER_NONE) if variant == "reg_bg_both" else owner != gt_owner
+            region = (owner == OWNER_NONE) & (gt_owner == OWNER_NONE) if variant != "reg_mismatch" else owner != gt_owner
+            if variant in ("reg_fixture", "reg_table"):
+                fixture = np.isin(g.frames["wrist"].segmentation, fixture_ids)
+                region &= fixture if variant == "reg_fixture" else ~fixture
         else:
             region = {"reg_arm": owner == OWNER_ARM, "reg_bg": owner == OWNER_NONE, "reg_obj": owner >= 0}[variant]
         wrist = g.images["wrist"].copy()
@@ -336,6 +343,7 @@ def main(argv=None) -> None:
             emb, objects = a.emb, dict(a.scene.objects)
             gt_fn = rf.gt_observation_fn(env, emb.arm_model, a.q, objects)
             synth_fn = lambda q, o, held: a.synth.observation(q, o, held)  # noqa: E731
+            fixture_ids = np.array([i for n, i in a.obs.seg_ids.items() if n.startswith(("bin_", "marker_"))], np.int64)
             seeds_of = rf.noise_seeds(spec.seed)
             noise = seeds_of["gt_a" if args.flow_noise == "same" else "synth"]
 
@@ -347,7 +355,8 @@ def main(argv=None) -> None:
                 ref = roll(gt_fn, seeds_of["gt_a"])
                 res = {}
                 for v in variants:
-                    mixed, holes = _mix(synth_fn, gt_fn, a.synth, v, (a.obs.frames["wrist"], a.labels["wrist"]), spec.seed), []
+                    mixed, holes = _mix(synth_fn, gt_fn, a.synth, v, (a.obs.frames["wrist"], a.labels["wrist"]), spec.seed,
+                                         fixture_ids), []
 
                     def observe(q, o, held, mixed=mixed, holes=holes):
                         obs = mixed(q, o, held)

@@ -14,19 +14,22 @@ ROOT = Path(__file__).resolve().parents[2]
 TOOL = str(ROOT / "tools" / "fidelity_attribution.py")
 
 
+VARIANTS = ["gt", "synth", "reg_bg", "reg_bg_both", "reg_mismatch", "reg_fixture", "reg_table", "synth_warp", "holesGT",
+            "gt_noise", "gt_shift"]
+
+
 def test_attribution_replays_gt_exactly_and_records_each_variant(tmp_path):
     out = tmp_path / "attr.jsonl"
     run = subprocess.run([sys.executable, TOOL, "--policy", "minivla-untrained", "--seeds", "1",
-                          "--variants", "gt,synth,reg_bg,reg_bg_both,reg_mismatch,synth_warp,holesGT,gt_noise,gt_shift",
+                          "--variants", ",".join(VARIANTS),
                           "--out", str(out)],
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     rec = json.loads(out.read_text().splitlines()[0])
     variants = rec["variants"]
-    assert rec["seed"] == 1 and set(variants) == {"gt", "synth", "reg_bg", "reg_bg_both", "reg_mismatch", "synth_warp", "holesGT",
-                                                  "gt_noise", "gt_shift"}
+    assert rec["seed"] == 1 and set(variants) == set(VARIANTS)
     assert variants["gt"]["div_cm"] == 0.0  # the same noise seed on GT renders replays the reference
-    for v in ("synth", "reg_bg", "reg_bg_both", "reg_mismatch", "synth_warp", "holesGT"):
+    for v in ("synth", "reg_bg", "reg_bg_both", "reg_mismatch", "reg_fixture", "reg_table", "synth_warp", "holesGT"):
         assert isinstance(variants[v], str) or (variants[v]["div_cm"] >= 0.0 and 0.0 <= variants[v]["wrist_holes"] <= 0.5)
     # perturbed GT renders: no synthesis, so no holes
     for v in ("gt_noise", "gt_shift"):
@@ -78,6 +81,33 @@ def test_owner_map_follows_the_synthesizer_convention(load_tool):
     owner = tool.owner_map(frame, labels, ["red", "blue"])
     assert owner.dtype == np.int16
     assert owner.tolist() == [[OWNER_NONE, OWNER_ARM, OWNER_ARM], [1, 0, OWNER_NONE]]
+
+
+def test_region_variants_take_the_synthesized_pixels_they_name(load_tool):
+    """Each region variant shows the synthesized wrist view exactly on its region and GT elsewhere."""
+    from types import SimpleNamespace
+
+    from corevla.synth.exo import OWNER_ARM, OWNER_NONE
+    from corevla.synth.voxels import SegLabels
+    from corevla.types import CameraFrame, Observation
+
+    tool = load_tool("fidelity_attribution")
+    # pixel:       0 table  1 table  2 marker  3 cube   4 arm   5 table (synth drew the cube there)
+    seg = np.array([[1, 1, 50, 4, 7, 1]], np.int32)
+    synth_owner = np.array([[OWNER_NONE, OWNER_NONE, OWNER_NONE, 0, OWNER_ARM, 0]], np.int16)
+    labels = SegLabels(frozenset({7}), {"red": 4})
+    frame = CameraFrame(rgb=np.zeros((1, 6, 3), np.uint8), depth=np.ones((1, 6), np.float32), segmentation=seg,
+                        intrinsic=np.eye(3), cam2world=np.eye(4))
+    synth = SimpleNamespace(objects=["red"], last_stats=SimpleNamespace(owner={"wrist": synth_owner}))
+    full = lambda v: {"base": np.full((1, 6, 3), v, np.uint8), "wrist": np.full((1, 6, 3), v, np.uint8)}  # noqa: E731
+    synth_fn = lambda q, o, h: Observation(images=full(100), state=np.ones(7))  # noqa: E731
+    gt_fn = lambda q, o, h: Observation(images=full(0), state=np.zeros(7), frames={"wrist": frame})  # noqa: E731
+    expect = {"reg_bg": [0, 1, 2], "reg_obj": [3, 5], "reg_arm": [4], "reg_bg_both": [0, 1, 2], "reg_mismatch": [5],
+              "reg_fixture": [2], "reg_table": [0, 1]}
+    for variant, cols in expect.items():
+        obs = tool._mix(synth_fn, gt_fn, synth, variant, (frame, labels), fixture_ids=np.array([50]))(None, {}, None)
+        assert np.flatnonzero(obs.images["wrist"][0, :, 0]).tolist() == cols, variant
+        assert not obs.images["base"].any() and not obs.state.any()  # GT base view and proprioception
 
 
 def test_warp_of_the_anchor_wrist_frame(load_benchmark, load_tool):
