@@ -236,12 +236,19 @@ def summarize(records: list[dict]) -> dict:
                           synth_median_cm=stat("synth_vs_gt", v)["median_cm"],
                           floor_median_cm=stat("gt_vs_gt", v)["median_cm"])
                   for k, v in sorted(by_stop.items())}
+    # a cube held at the anchor (session 53: the synthesized wrist table moves these rollouts most)
+    by_held = {}
+    for tag, recs in (("cube held", [r for r in synthesized if r.get("held")]),
+                      ("none held", [r for r in synthesized if not r.get("held")])):
+        med_sh, med_fh = stat("synth_vs_gt", recs)["median_cm"], stat("gt_vs_gt", recs)["median_cm"]
+        by_held[tag] = dict(anchors=len(recs), synth_median_cm=med_sh, floor_median_cm=med_fh,
+                            ratio=None if med_sh is None or not med_fh else med_sh / med_fh)
     errors = sum(1 for r in valid if r["errors"])
     goal = None if med_s is None or ratio_paired is None else bool(med_s < 2.0 and ratio_paired <= 1.5)
     return dict(anchors=len(valid), divergence=s, median_ratio_synth_to_floor=ratio,
                 median_ratio_synth_to_floor_same_anchors=ratio_paired,
                 median_ratio_same_anchors_ci95=None if ci is None else list(ci), stops=stops,
-                by_stop=stop_pairs,
+                by_stop=stop_pairs, by_held=by_held,
                 median_steps=steps, anchors_with_synthesis_errors=errors, goal_met=goal)
 
 
@@ -272,6 +279,10 @@ def format_summary(s: dict, policy_name: str) -> str:
         for k, d in s["by_stop"].items():
             lines.append(f"  {k:28s}{d['anchors']:5d} ({d['held']} held)  {d['synth_median_cm']:.2f} / "
                          f"{d['floor_median_cm']:.2f}")
+    for k, d in (s.get("by_held") or {}).items():
+        if d["anchors"] and d["ratio"] is not None:
+            lines.append(f"{k} at the anchor: {d['anchors']} anchors, synth-vs-GT median {d['synth_median_cm']:.2f} cm, "
+                         f"floor {d['floor_median_cm']:.2f} cm, ratio {d['ratio']:.2f}")
     lines.append(f"stops: {s['stops']}; median control steps: {s['median_steps']}; "
                  f"anchors with a synthesis error: {s['anchors_with_synthesis_errors']}")
     return "\n".join(lines)

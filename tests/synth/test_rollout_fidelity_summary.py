@@ -39,6 +39,14 @@ def test_floor_over_the_synthesized_anchors_drives_the_goal(load_benchmark):
     assert abs(c["synth_median_cm"] - 1.9) < 1e-9 and abs(c["floor_median_cm"] - 0.8) < 1e-9
     assert (by["synth cap, GT cap"]["anchors"], by["synth cap, GT cap"]["held"]) == (2, 1)  # anchors 1 and 2
     assert "synth contact, GT cap" in rf.format_summary(rf.summarize(recs), "p")
+    # the same anchors split by a cube held at the anchor (anchor 1: synth 1.5 cm, floor 1.0 cm)
+    held = rf.summarize(recs)["by_held"]
+    assert held["cube held"]["anchors"] == 1 and held["none held"]["anchors"] == 2
+    assert held["cube held"]["ratio"] == pytest.approx(1.5)
+    none = held["none held"]
+    assert none["synth_median_cm"] == pytest.approx(1.85) and none["floor_median_cm"] == pytest.approx(1.0)
+    assert "cube held at the anchor: 1 anchors, synth-vs-GT median 1.50 cm, floor 1.00 cm, ratio 1.50" in rf.format_summary(
+        rf.summarize(recs), "p")
 
 
 def test_the_same_anchor_ratio_carries_a_paired_bootstrap_interval(load_benchmark):
