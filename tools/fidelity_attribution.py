@@ -29,15 +29,20 @@ each mix from ``gt`` says how much that part of the synthesis moves the policy:
   perfect inpainter would give;
 - ``gt_noise`` / ``gt_shift``: the simulator's observations with a perturbation no one would
   call a synthesis error: Gaussian pixel noise of sigma 2 of 255 (``gt_noise:S`` for sigma
-  S; a generator seeded by the anchor's seed), or both images shifted by one pixel to the right (the first column
-  repeated). How far these move the rollout is the policy's own sensitivity, a floor for
-  any synthesizer;
+  S; a generator seeded by the anchor's seed), or both images shifted by one pixel to the
+  right (the first column repeated). How far these move the rollout is the policy's own
+  sensitivity to its input (docs/results.md, session 53);
 - ``gt``: the ground-truth rollout again (must give 0: the rollouts are deterministic).
 
 With ``--flow-noise other`` every variant is rolled out with the benchmark's ``synth``
 noise seed instead, against the same ``gt_a`` reference: ``gt`` is then the benchmark's
 GT-vs-GT floor and ``synth`` its synth-vs-GT divergence, so that ``gt_noise`` / floor is
 the ratio a synthesizer whose only error is imperceptible pixel noise would score.
+
+One JSONL line per anchor: per variant ``div_cm``, ``steps``, ``stop`` and ``wrist_holes``
+(the mean fraction of the imagined wrist view that was inpainted), or the SynthesisError
+that ended its rollout. ``--summarize`` prints the paired summary of a file again, and
+``--plot`` draws divergence against the ``gt_noise:S`` variants' sigma.
 
     .venv/bin/python tools/fidelity_attribution.py --policy CKPT --seeds 5,8,13,22 \\
         --variants synth,wristGT,baseGT,reg_bg --out attribution.jsonl
