@@ -198,6 +198,13 @@ def _mix(synth_fn, gt_fn, synth, variant: str, anchor_wrist=None, seed: int = 0,
     return fn
 
 
+def common_anchors(recs: list[dict]) -> tuple[list[str], list[dict]]:
+    """The variants of the records (the first record's) and the records in which every one
+    of them rolled out (a SynthesisError drops an anchor)."""
+    variants = list(recs[0]["variants"]) if recs else []
+    return variants, [r for r in recs if all(isinstance(r["variants"].get(v), dict) for v in variants)]
+
+
 def summarize(recs: list[dict]) -> str:
     """Per variant, the median / mean / p90 divergence over every anchor it rolled out; then,
     over the anchors every variant rolled out (a SynthesisError drops an anchor), the same
@@ -206,7 +213,7 @@ def summarize(recs: list[dict]) -> str:
     variant's median over that floor's median."""
     if not recs:
         return "no records"
-    variants = list(recs[0]["variants"])
+    variants, common = common_anchors(recs)
     noise = {r.get("flow_noise", "same") for r in recs}
     lines = [f"{len(recs)} anchors; endpoint divergence from the GT rollout (cm), flow-noise seed: {'/'.join(sorted(noise))}"]
     for v in variants:
@@ -214,7 +221,6 @@ def summarize(recs: list[dict]) -> str:
         if len(d):
             lines.append(f"  {v:12s} n={len(d):3d} median {np.median(d):6.2f} mean {d.mean():6.2f} "
                          f"p90 {np.percentile(d, 90):6.2f}")
-    common = [r for r in recs if all(isinstance(r["variants"].get(v), dict) for v in variants)]
     if not common:
         return "\n".join(lines)
     lines.append(f"over the {len(common)} anchors every variant rolled out:")
@@ -248,11 +254,10 @@ def plot_sensitivity(recs: list[dict], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    variants = list(recs[0]["variants"]) if recs else []
+    variants, common = common_anchors(recs)
     noisy = sorted((noise_sigma(v), v) for v in variants if noise_sigma(v) is not None)
     if not noisy:
         raise ValueError("--plot needs records with gt_noise or gt_noise:S variants")
-    common = [r for r in recs if all(isinstance(r["variants"].get(v), dict) for v in variants)]
     if not common:
         raise ValueError("no anchor has a rollout of every variant: nothing to plot")
 
@@ -307,10 +312,11 @@ def main(argv=None) -> None:
     bad = [v for v in variants if v not in VARIANTS and not v.startswith("gt_noise:")]
     if bad:
         ap.error(f"unknown variants {bad}; choose from {', '.join(VARIANTS)}, or gt_noise:S for pixel noise of sigma S")
-    try:
-        [noise_sigma(v) for v in variants]
-    except ValueError as e:
-        ap.error(str(e))
+    for v in variants:
+        try:
+            noise_sigma(v)
+        except ValueError as e:
+            ap.error(str(e))
     seeds = [int(s) for s in args.seeds.split(",") if s]
     if not seeds:
         ap.error("--seeds names no seed")
