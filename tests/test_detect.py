@@ -7,6 +7,7 @@ h ~ N(m_k, A_k A_k^T) (correlated dimensions), episodes of 20-40 queries.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -326,6 +327,12 @@ def test_a_task_without_a_bank_is_an_error_or_goes_unscored(world):
     assert det.update(far[0], "push").query_index == 6
     det.reset()
     assert det.unscored == 0
+    # an unscored query's latent is still checked: a broken policy output is refused
+    with pytest.raises(ValueError, match="NaN or inf"):
+        det.update(np.full(D, np.nan), "stack")
+    with pytest.raises(ValueError, match="got 3 latent samples"):
+        det.update(np.zeros((3, D)), "stack")
+    assert det.t == 0 and det.unscored == 0
 
 # ---- conformal band -----------------------------------------------------------------------
 def test_conformal_band_tracks_time_varying_scores():
@@ -397,6 +404,12 @@ def test_replace_tasks_swaps_one_task_and_repools_the_band(world, tmp_path):
     assert loaded.metadata() == merged.metadata()
     with pytest.raises(BankMismatchError, match="policy"):
         replace_tasks(bank, dataclasses.replace(other, policy_name="other@1"))
+    # a bank re-thresholded at another quantile carries that config's digest: no silent merge
+    with pytest.raises(BankMismatchError, match="config digest"):
+        replace_tasks(bank, with_quantile(other, 0.99))
+    assert with_quantile(other, 0.95).config_digest == bank.config_digest
+    q99 = dataclasses.replace(CoReConfig(), tau_quantile=0.99).digest()
+    assert with_quantile(other, 0.99).config_digest == q99
 
 
 def test_identity_mismatch_is_a_clear_error(world, tmp_path):
@@ -426,6 +439,36 @@ def test_bad_bank_files(tmp_path):
         Bank.load(nometa)
     with pytest.raises(FileNotFoundError):
         Bank.load(tmp_path / "missing.npz")
+
+
+def test_damaged_bank_metadata_is_a_value_error(world, tmp_path):
+    """A bank whose metadata lost a key, or whose tau or calibration scores were damaged,
+    is refused with a ValueError that says so (not a bare KeyError, not a NaN tau that
+    would never fire)."""
+    _, _, _, bank = world
+    with np.load(bank.save(tmp_path / "bank.npz")) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(arrays["meta"].tobytes())
+
+    def write(name, m=None, **changed):
+        path = tmp_path / name
+        a = dict(arrays, **changed)
+        if m is not None:
+            a["meta"] = np.frombuffer(json.dumps(m).encode(), np.uint8)
+        np.savez(path, **a)
+        return path
+
+    with pytest.raises(ValueError, match="lacks or garbles 'latent_dim'"):
+        Bank.load(write("nodim.npz", {k: v for k, v in meta.items() if k != "latent_dim"}))
+    bad_tau = json.loads(json.dumps(meta))
+    bad_tau["tasks"][0]["tau"] = float("nan")
+    with pytest.raises(ValueError, match="tau=nan"):
+        Bank.load(write("nantau.npz", bad_tau))
+    with pytest.raises(ValueError, match="calibration scores for episodes of"):
+        Bank.load(write("short.npz", t0__cal_scores=arrays["t0__cal_scores"][:-1]))
+    with pytest.raises(ValueError, match="not JSON"):
+        Bank.load(write("garbled.npz", meta=np.frombuffer(b"\xff{", np.uint8)))
+    assert Bank.load(write("same.npz", meta)).metadata() == bank.metadata()
 
 
 # ---- degenerate inputs ---------------------------------------------------------------------
@@ -497,6 +540,11 @@ def test_too_few_episodes_are_errors():
     _, eps = make_data(rng, tasks=("push",), n=6, lengths=(3, 4))
     with pytest.raises(ValueError, match="6 calibration queries, need >= 20"):
         fit_bank(eps, POLICY, D, K, progress=False)
+    _, eps = make_data(rng, tasks=("push",), n=10)
+    with pytest.raises(ValueError, match=r"tau_quantile must be in \(0, 1\]"):
+        fit_bank(eps, POLICY, D, K, config=dataclasses.replace(CoReConfig(), tau_quantile=1.5), progress=False)
+    top = fit_bank(eps, POLICY, D, K, config=dataclasses.replace(CoReConfig(), tau_quantile=1.0), progress=False)
+    assert top.tasks["push"].tau == top.tasks["push"].cal_scores.max()
     _, eps = make_data(rng, tasks=("push",), n=6)
     with pytest.raises(ValueError, match="duplicate episode seeds"):
         fit_bank(eps, POLICY, D, K, seeds_by_task={"push": [1, 1, 2, 3, 4, 5]}, progress=False)

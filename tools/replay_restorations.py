@@ -46,6 +46,7 @@ def manifest_line(store: Path, key: str) -> tuple[dict, str | None]:
 EPISODE_FIELDS = ("valid", "success", "steps", "recovery_steps", "n_restored", "n_recoveries", "first_trigger_step")
 RECOVERY_FIELDS = ("trigger_step", "anchor_step", "anchor_kind", "rollout_ticks", "rejoin_offset", "restore", "result",
                    "physical_steps")
+RETIRED_RESULT_KEYS = ("steps",)  # RealignResult.steps: always 0, dropped in session 54
 
 
 def stored_record(store: Path, episode_id: str) -> dict:
@@ -59,11 +60,19 @@ def stored_record(store: Path, episode_id: str) -> dict:
     return good[episode_id]
 
 
+def _current(rec: dict) -> dict:
+    """A recovery record without the fields a later corevla dropped."""
+    if isinstance(rec.get("result"), dict):
+        rec = {**rec, "result": {k: v for k, v in rec["result"].items() if k not in RETIRED_RESULT_KEYS}}
+    return rec
+
+
 def differences(stored: dict, replayed: dict) -> list[str]:
     """What a replayed episode record does differently from the stored one (empty: the same)."""
     out = [f"{k}: stored {stored.get(k)!r}, replayed {replayed.get(k)!r}" for k in EPISODE_FIELDS
            if stored.get(k) != replayed.get(k)]
     for i, (a, b) in enumerate(zip(stored.get("recoveries", []), replayed.get("recoveries", []))):
+        a, b = _current(a), _current(b)
         out += [f"recovery {i} {k}: stored {a.get(k)!r}, replayed {b.get(k)!r}" for k in RECOVERY_FIELDS if a.get(k) != b.get(k)]
     return out
 

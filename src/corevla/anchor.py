@@ -65,13 +65,18 @@ def integrate_chunk(q0: np.ndarray, chunk: np.ndarray, h: int) -> np.ndarray:
     return np.asarray(chunk[h - 1], dtype=np.float64).copy()
 
 
+def _q7(f: TraceFrame) -> np.ndarray:
+    """The frame's recorded configuration: six arm joints and the gripper command."""
+    return np.concatenate([f.scene.qpos[:6], [f.obs.state[6]]])
+
+
 def clean_divergence(frame: TraceFrame, clean: np.ndarray, n_exec: int,
                      tcp_of: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
     """Eq. 4, second case, for every step j of the frame's chunk: [N]. Step 0 is the
     recorded configuration, step j the chunk's j-th target; the clean path is padded with
     its last row where the clean rollout ended earlier."""
     clean = np.asarray(clean, dtype=np.float64)
-    q0 = np.concatenate([frame.scene.qpos[:6], [frame.obs.state[6]]])
+    q0 = _q7(frame)
     out = np.empty(n_exec)
     for j in range(n_exec):
         q = integrate_chunk(q0, frame.chunk, j)
@@ -116,6 +121,7 @@ def find_anchor(
     tcp_of: Callable[[np.ndarray], np.ndarray] | None = None,
     clean_displaced: Callable[[TraceFrame], bool] | None = None,
     min_clearance: float = ANCHOR_CLEARANCE,
+    tcp_at: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Anchor:
     """Scan ``trace`` from ``trace.start`` for the divergence onset and return the anchor.
 
@@ -128,7 +134,10 @@ def find_anchor(
     rollout's (an Object Displace or a dropped cube leaves the arm on its clean path
     while the scene is not). ``clean_under_new(frame)`` decides the fallback: the most
     recent gated frame whose short rollout under the new instruction stays in
-    distribution.
+    distribution; frames the detector scored above tau_k are passed over. ``tcp_at``
+    (FK of a 7-D configuration to the TCP), when given, gates the refined anchor as the
+    frames are gated: h* is pulled back along the chunk until the TCP clears every object
+    by ``min_clearance``.
     """
     if len(trace) == 0:
         raise ValueError("cannot anchor on an empty trace")
@@ -140,7 +149,7 @@ def find_anchor(
     gated: list[int] = []
     for i in range(trace.start, len(trace)):
         f = trace[i]
-        prev = trace[i - 1] if i > trace.start else None
+        prev = trace.predecessor(i) if i > trace.start else None
         if not passes_gates(f, prev, half_extents, min_clearance):
             continue
         gated.append(i)
@@ -162,17 +171,27 @@ def find_anchor(
             if last_sub is None:  # diverged from the first admissible frame on
                 return _anchor_at(trace, i, 0, "start", div)
             h = refine_h_star(steps[last_sub], delta, n_exec)
+            if tcp_at is not None:
+                h = _clear_h(trace[last_sub], h, tcp_at, half_extents, min_clearance)
             return _anchor_at(trace, last_sub, h, "onset", div)
         last_sub = i
     # no onset: the most recent in-distribution frame whose short rollout under l' stays clean
     for i in reversed(gated):
-        if clean_under_new is None or clean_under_new(trace[i]):
+        if trace[i].in_distribution and (clean_under_new is None or clean_under_new(trace[i])):
             return _anchor_at(trace, i, 0, "fallback", div)
     return _anchor_at(trace, gated[-1] if gated else trace.start, 0, "fallback", div)
 
 
+def _clear_h(f: TraceFrame, h: int, tcp_at, half_extents: dict, min_clearance: float) -> int:
+    """The largest h' <= h whose integrated configuration keeps the TCP ``min_clearance`` from
+    every object of the frame's scene (h' = 0 is the gated frame itself)."""
+    while h > 0 and clearance(tcp_at(integrate_chunk(_q7(f), f.chunk, h)), f.scene, half_extents) <= min_clearance:
+        h -= 1
+    return h
+
+
 def _anchor_at(trace: Trace, index: int, h: int, kind: str, div: dict[int, float]) -> Anchor:
     f = trace[index]
-    q7 = np.concatenate([f.scene.qpos[:6], [f.obs.state[6]]])
+    q7 = _q7(f)
     q = integrate_chunk(q7, f.chunk, h) if h > 0 else q7
     return Anchor(index=index, h_star=h, q=q, scene=f.scene, kind=kind, divergence=div)

@@ -253,11 +253,11 @@ class CoReController:
             self.labels = {cam: emb.seg_labels(obs.seg_ids) for cam in obs.frames}
         self.synth.capture(obs.frames, self.labels, {n: o for n, o in scene.objects.items()})
         held = emb.prims.holding()
-        frame = TraceFrame(self.step, obs, out.actions[0], scene, emb.tcp(), self.prompt, held,
-                           policy_step=self.policy_step)
-        self.trace.append(frame)
         force = self.oracle and self.detector.t in (self.switch_query, self.perturb_query)
         event = self.detector.update(out.latent, emb.task_of(self.prompt), force=force)
+        scored = self.detector.history[-1]
+        self.trace.append(TraceFrame(self.step, obs, out.actions[0], scene, emb.tcp(), self.prompt, held,
+                                     score=scored.score, threshold=scored.threshold, policy_step=self.policy_step))
         if event is not None:
             if self.switched_from is None and self.clean is None:
                 # no instruction change and no clean reference rollout, which the
@@ -287,22 +287,26 @@ class CoReController:
                                  cfg.anchor_delta_q if joint else cfg.anchor_delta_tcp,
                                  noise_seed=POLICY_SEED_OFFSET + self.seed, clean_path=self._clean_path,
                                  tcp_of=None if joint else emb.tcp_of,
-                                 clean_displaced=self._clean_displaced if self.clean_objects else None)
+                                 clean_displaced=self._clean_displaced if self.clean_objects else None,
+                                 tcp_at=emb.tcp_of)
         else:
             anchor = find_anchor(self.trace, self.policy, self.switched_from, self.prompt, self.sigma, half,
-                                 cfg.anchor_delta, noise_seed=POLICY_SEED_OFFSET + self.seed)
+                                 cfg.anchor_delta, noise_seed=POLICY_SEED_OFFSET + self.seed, tcp_at=emb.tcp_of)
         af = self.trace[anchor.index]
         rec = RecoveryRecord(self.step, _finite(event.score), anchor.index, af.step, anchor.kind, anchor.h_star,
                              trigger_query=int(event.query_index), trigger_reason=event.reason,
                              trigger_threshold=_finite(event.threshold), score_trace=self._score_trace())
         live = emb.object_poses()
+        parked = emb.prims.put_down_pose()
+        if parked is not None:  # realignment puts a held object down first: judge it where it will lie
+            live[parked.name] = parked
         remainder = np.zeros((0, 7))
         if self.variant == "episode-reset":
             rejoin, q_star = dict(self.initial_scene.objects), self.initial_q
-            subset = displaced_set(live, rejoin, cfg)
+            subset = rec.displaced = displaced_set(live, rejoin, cfg)
         elif self.variant == "anchor-rollback":
             rejoin, q_star = dict(anchor.scene.objects), anchor.q
-            subset = displaced_set(live, rejoin, cfg)
+            subset = rec.displaced = displaced_set(live, rejoin, cfg)
         else:
             rejoin = dict(anchor.scene.objects)  # objects are static in imagination
             try:

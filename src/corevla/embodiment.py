@@ -50,6 +50,10 @@ class Realigner(Protocol):
     def put_down(self) -> Actions:
         """Put the held object down in place (not counted as a restoration)."""
 
+    def put_down_pose(self) -> ObjectPose | None:
+        """Where ``put_down`` would leave the held object (None: nothing held). The probes'
+        hybrid seed (Eq. 7) places a held object outside S there, as realignment will."""
+
     def pick_and_place(self, name: str, position: np.ndarray, closing: np.ndarray | None = None,
                        eps_verify: float = 0.03, retries: int = 1) -> Actions:
         """Move object ``name`` to ``position`` (finger axis ``closing`` at release),

@@ -49,10 +49,11 @@ def forced_set(
     goal_regions: list[np.ndarray],
     cfg: CoReConfig,
 ) -> set[str]:
-    """F: displaced objects that are referenced, near a task entity, or in a goal region.
+    """F: displaced objects that are referenced, within r_veto of a task entity, or in a goal region.
 
-    Task entities are the rejoin positions of the referenced objects plus the goal sites;
-    goal regions are xy centres of radius ``goal_radius``. Distances use live poses.
+    Task entities are the rejoin positions of the referenced objects plus ``task_entities``
+    (CoRe passes none: the goal sites enter as ``goal_regions``, xy centres of radius
+    ``goal_radius``). Distances use live poses.
     """
     entities = [rejoin[n].position for n in referenced if n in rejoin] + [np.asarray(e, float) for e in task_entities]
     forced = set()
@@ -76,10 +77,12 @@ def candidate_subsets(displaced: list[str], forced: set[str]) -> Iterator[frozen
 
 
 def arm_divergence(q_s: np.ndarray, q_ref: np.ndarray) -> float:
-    """Eq. 7 over the comparable frames t = 1..L (joint space, arm joints)."""
+    """Eq. 7 over the comparable frames t = 1..L (joint space, arm joints). Frame 0 is the
+    shared seed; with no comparable frame the probe certifies nothing (inf), unless
+    neither rollout left the seed (0)."""
     L = min(len(q_s), len(q_ref)) - 1
     if L < 1:
-        return 0.0
+        return 0.0 if len(q_s) <= 1 and len(q_ref) <= 1 else float("inf")
     return float(np.mean(np.linalg.norm(np.asarray(q_s)[1 : L + 1, :6] - np.asarray(q_ref)[1 : L + 1, :6], axis=1)))
 
 
@@ -89,7 +92,7 @@ class SubsetChoice:
     displaced: list[str]
     forced: list[str]
     probes: list[dict] = field(default_factory=list)  # {subset, d_arm | error}
-    reason: str = ""  # "probe" | "all-displaced: ..." | "nothing displaced"
+    reason: str = ""  # "probe" | "all-displaced: <why>" | "nothing displaced"
 
 
 def select_subset(
@@ -119,6 +122,10 @@ def select_subset(
         if d < cfg.subset_eps:
             choice.restore, choice.reason = sorted(S), "probe"
             return choice
-    failed = choice.probes and ok_probes == 0
-    choice.reason = "all-displaced: " + ("every probe's synthesis failed" if failed else "no subset passed")
+    if not choice.probes:
+        choice.reason = "all-displaced: every displaced object is forced"
+    elif ok_probes == 0:
+        choice.reason = "all-displaced: every probe's synthesis failed"
+    else:
+        choice.reason = "all-displaced: no subset passed"
     return choice

@@ -6,7 +6,8 @@ motion-planned pick-and-place in top-first height order (verified within eps_ver
 one retry, at most ``restore_cap_per_object`` per episode; an object waits for any object
 that rests on it, sits where it is to go, or supports its rejoin pose, and a displaced
 object outside S* sitting where S* is to go is restored as well), unrecoverable cases become a
-structured intervention request, and the arm is moved to the rejoin configuration q*
+structured intervention request (an object of S* still held after its restore failed or
+was capped is put down in place), and the arm is moved to the rejoin configuration q*
 (three segments plus a gripper ramp). The result is a generator of actions, so the
 episode loop executes (and counts) every physical step.
 """
@@ -34,7 +35,6 @@ class RealignResult:
     cleared: list[str] = field(default_factory=list)  # outside S*, restored because they occupied a rejoin pose of S*
     interventions: list[dict] = field(default_factory=list)  # structured intervention requests
     arm_ok: bool = False
-    steps: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,6 +110,15 @@ def blockers(
     return out
 
 
+def _put_down(prims: Realigner, held: str, res: RealignResult):
+    """Put the held object down in place, recorded in ``res`` (an intervention if it fails)."""
+    r = yield from prims.put_down()
+    if r.ok:
+        res.put_down.append(held)
+    else:
+        res.interventions.append(dict(kind="put_down", object=held, reason=r.reason))
+
+
 def realign(
     prims: Realigner,
     subset: list[str],
@@ -131,11 +140,7 @@ def realign(
     res = RealignResult()
     held = prims.holding()
     if held is not None and held not in subset:
-        r = yield from prims.put_down()
-        if r.ok:
-            res.put_down.append(held)
-        else:
-            res.interventions.append(dict(kind="put_down", object=held, reason=r.reason))
+        yield from _put_down(prims, held, res)
     live = prims.object_poses()
     todo = list(subset)
     if half_extents is not None:
@@ -148,11 +153,15 @@ def realign(
         target = rejoin[name]
         closing = quat_to_matrix(target.quaternion)[:, 0]
         r = yield from prims.pick_and_place(name, target.position, closing=closing, eps_verify=cfg.eps_verify, retries=1)
-        restore_counts[name] = restore_counts.get(name, 0) + 1
+        if getattr(r, "attempts", 1) > 0:  # a target refused before any motion does not use up the cap
+            restore_counts[name] = restore_counts.get(name, 0) + 1
         if r.ok:
             res.restored.append(name)
         else:
             res.interventions.append(dict(kind="restore", object=name, reason=r.reason, attempts=r.attempts))
+    held = prims.holding()
+    if held is not None:  # an object of S* whose restore was capped or failed in the gripper
+        yield from _put_down(prims, held, res)
     r = yield from prims.move_arm(np.asarray(q_star)[:6], gripper=float(q_star[6]), ramp_steps=cfg.gripper_ramp_steps)
     res.arm_ok = bool(r.ok)
     if not r.ok:

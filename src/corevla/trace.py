@@ -23,17 +23,30 @@ class TraceFrame:
     tcp: np.ndarray  # [3] TCP position at the query
     prompt: str
     held: str | None = None  # object in the gripper at the query, if any
-    score: float | None = None  # detector score s_t (Eq. 2)
+    score: float | None = None  # detector score s_t (Eq. 2); NaN: the task has no bank
+    threshold: float | None = None  # tau_k at the query
     policy_step: int = -1  # policy control steps before the query (recovery motions excluded)
+
+
+    @property
+    def in_distribution(self) -> bool:
+        """s_t <= tau_k, or not scored (no detector score recorded, or a task without a bank)."""
+        return self.score is None or self.threshold is None or not self.score > self.threshold
 
 
 @dataclass
 class Trace:
     frames: list[TraceFrame] = field(default_factory=list)
     start: int = 0  # index of the most recent recovery endpoint (scan start for the anchor)
+    resumed: set[int] = field(default_factory=set)  # first frames after a handoff
 
     def append(self, frame: TraceFrame) -> None:
         self.frames.append(frame)
+
+    def predecessor(self, i: int) -> TraceFrame | None:
+        """The query recorded just before frame ``i``; None for the first frame and for the
+        first frame after a handoff (realignment moved the scene after the frame before it)."""
+        return None if i == 0 or i in self.resumed else self.frames[i - 1]
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -47,3 +60,4 @@ class Trace:
             raise IndexError(f"anchor index {index} outside the trace (0..{len(self.frames) - 1})")
         del self.frames[index + 1 :]
         self.start = index
+        self.resumed = {i for i in self.resumed if i <= index} | {index + 1}

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -115,3 +117,41 @@ def test_unchanged_instruction_without_divergence_falls_back_to_the_latest_gated
     a = find_anchor(make_trace(n=4), ScriptedPolicy(), "old", "old", SIGMA, HALF, 0.012, noise_seed=0,
                     clean_path=_clean_path_stopping_at(np.inf))
     assert (a.kind, a.index) == ("fallback", 3)
+
+
+def test_the_fallback_passes_over_frames_the_detector_scored_above_tau():
+    tr = make_trace(n=5)
+    for i, s in [(3, 12.0), (4, 13.0)]:  # the run that fired: s_t > tau_k = 10
+        tr.frames[i] = dataclasses.replace(tr[i], score=s, threshold=10.0)
+    tr.frames[2] = dataclasses.replace(tr[2], score=float("nan"), threshold=float("nan"))  # unscored
+    assert [f.in_distribution for f in tr.frames] == [True, True, True, False, False]
+    a = find_anchor(tr, ScriptedPolicy(), "old", "new", SIGMA, HALF, 0.09, noise_seed=0)
+    assert (a.kind, a.index) == ("fallback", 2)
+
+
+def test_the_refined_anchor_is_pulled_back_until_it_clears_every_object():
+    pol = ScriptedPolicy(step=0.01, onset_q=0.1)
+    tr = make_trace(n=6)
+    free = find_anchor(tr, pol, "old", "new", SIGMA, HALF, delta=0.09, noise_seed=0)
+    assert (free.index, free.h_star) == (2, 3)  # frame 2's chunk targets 0.09, 0.10, 0.11
+    # FK that puts the TCP 1 cm above the red cube once joint 0 passes 0.095
+    near = lambda q: np.array([0.0, 0.0, 0.05]) if q[0] > 0.095 else np.array([0.3, 0.0, 0.3])  # noqa: E731
+    a = find_anchor(tr, pol, "old", "new", SIGMA, HALF, delta=0.09, noise_seed=0, tcp_at=near)
+    assert (a.kind, a.index, a.h_star) == ("onset", 2, 1) and np.allclose(a.q, tr[2].chunk[0])
+    always = find_anchor(tr, pol, "old", "new", SIGMA, HALF, 0.09, 0, tcp_at=lambda q: np.array([0.0, 0.0, 0.05]))
+    assert always.h_star == 0 and np.allclose(always.q[:6], tr[2].scene.qpos[:6])
+
+
+def test_the_first_frame_after_a_handoff_is_not_compared_with_the_pre_recovery_scene():
+    pol = ScriptedPolicy(step=0.01, onset_q=-1.0)  # diverges everywhere: the first admissible frame anchors
+    tr = make_trace(n=3, held=lambda i: "red" if i == 1 else None)  # frame 1 (the anchor) is not admissible
+    tr.truncate(1)
+    moved = dict(tr[1].scene.objects, red=cube("red", 0.2, 0.1))  # realignment moved red, then the query
+    after = make_trace(n=2)
+    for f in after.frames:
+        tr.append(dataclasses.replace(f, scene=dataclasses.replace(f.scene, objects=dict(moved))))
+    assert tr.predecessor(2) is None and tr.predecessor(3) is tr[2] and tr.predecessor(1) is tr[0]
+    a = find_anchor(tr, pol, "old", "new", SIGMA, HALF, 0.09, noise_seed=0)
+    assert (a.kind, a.index) == ("start", 2)
+    tr.truncate(0)  # a later truncation forgets handoffs beyond it
+    assert tr.resumed == {1}

@@ -45,6 +45,13 @@ def test_arm_divergence_mean_over_comparable_frames():
     s = np.zeros((3, 7))
     s[1:, 0] = 0.1
     assert arm_divergence(s, ref) == pytest.approx(0.1)  # L = 2 comparable frames after t=0
+    # a probe that stopped at its seed (or a reference that did) has no comparable frame:
+    # it certifies nothing, unless neither rollout left the seed
+    far = np.full((1, 7), 5.0)
+    assert arm_divergence(far, ref) == np.inf and arm_divergence(ref, far) == np.inf
+    assert arm_divergence(far, np.zeros((1, 7))) == 0.0
+    ch = select_subset(["a", "b"], {"a"}, ref, lambda S: far, CFG)
+    assert ch.restore == ["a", "b"] and ch.reason == "all-displaced: no subset passed"
 
 
 def test_select_subset_accepts_the_smallest_equivalent_subset():
@@ -72,6 +79,8 @@ def test_select_subset_falls_back_to_all_when_probes_fail():
     ch = select_subset(["a", "b"], set(), ref, lambda S: np.ones((4, 7)), CFG)
     assert ch.restore == ["a", "b"] and "no subset passed" in ch.reason
     assert select_subset([], set(), ref, bad, CFG).restore == []
+    ch = select_subset(["a", "b"], {"a", "b"}, ref, bad, CFG)  # nothing left to probe
+    assert ch.restore == ["a", "b"] and ch.probes == [] and ch.reason == "all-displaced: every displaced object is forced"
 
 
 # ------------------------------------------------------------------ imagine (Eq. 6)
@@ -108,8 +117,9 @@ def test_synthesis_failure_propagates_from_imagine():
 class FakePrims:
     """Records calls; each primitive is a generator of one action, like the real ones."""
 
-    def __init__(self, held=None, live=None, fail=()):
+    def __init__(self, held=None, live=None, fail=(), attempts=2):
         self.held, self.live, self.fail, self.calls = held, live or {}, set(fail), []
+        self.attempts = attempts  # of a failed pick_and_place
 
     def holding(self):
         return self.held
@@ -122,6 +132,9 @@ class FakePrims:
 
         return PrimitiveResult("x", ok, reason=reason, attempts=attempts)
 
+    def put_down_pose(self):
+        return None if self.held is None else cube(self.held, *self.live[self.held].position[:2])
+
     def put_down(self):
         self.calls.append(("put_down", self.held))
         self.held = None
@@ -131,7 +144,8 @@ class FakePrims:
     def pick_and_place(self, name, position, closing=None, eps_verify=0.03, retries=1):
         self.calls.append(("pick_and_place", name))
         yield np.zeros(7)
-        return self._ok(name not in self.fail, "grasp failed" if name in self.fail else "", 2)
+        failed = name in self.fail
+        return self._ok(not failed, "grasp failed" if failed else "", self.attempts if failed else 1)
 
     def move_arm(self, q, gripper, ramp_steps=20):
         self.calls.append(("move_arm", ramp_steps))
@@ -165,6 +179,23 @@ def test_realign_top_first_put_down_cap_and_interventions():
     # restore cap: a second recovery in the same episode does not move those objects again
     res2, _ = _run(realign(FakePrims(live=live), ["low"], rejoin, np.zeros(7), CFG, counts))
     assert res2.restored == [] and res2.interventions[0]["kind"] == "restore_cap"
+
+
+def test_realign_puts_down_a_capped_held_object_and_keeps_the_cap_for_refused_targets():
+    live = {"red": cube("red", 0, 0, 0.1), "blue": cube("blue", 0.1, 0, 0.02)}
+    rejoin = {n: cube(n, 0.2, 0.0) for n in live}
+    # red is in S* and held, but its cap is used up: it is put down before the arm moves
+    prims = FakePrims(held="red", live=live)
+    res, _ = _run(realign(prims, ["red"], rejoin, np.zeros(7), CFG, {"red": 1}))
+    assert res.interventions[0]["kind"] == "restore_cap" and res.put_down == ["red"]
+    assert [c[0] for c in prims.calls] == ["put_down", "move_arm"] and prims.held is None
+    # a target refused before any motion (attempts 0) does not use up the object's cap
+    prims = FakePrims(live=live, fail={"blue"}, attempts=0)
+    counts = {}
+    res, _ = _run(realign(prims, ["blue"], rejoin, np.zeros(7), CFG, counts))
+    assert res.interventions[0]["attempts"] == 0 and counts == {}
+    res, _ = _run(realign(FakePrims(live=live, fail={"blue"}), ["blue"], rejoin, np.zeros(7), CFG, counts))
+    assert counts == {"blue": 1} and res.interventions[0]["attempts"] == 2
 
 
 HALF = {n: np.array([0.02, 0.02, 0.02]) for n in ("blue", "purple", "yellow", "red")}

@@ -62,17 +62,22 @@ def test_pick_and_place_primitive_verifies_and_reports_failure(env, planner):
 
 def test_put_down_releases_a_held_cube_where_it_is(env, planner):
     from corevla.envs.langswitch.planner import run
+    from corevla.config import CoReConfig
     from corevla.envs.langswitch.primitives import Primitives
+    from corevla.probe import is_displaced
 
     env.reset(6)
     prims = Primitives(env, planner)
     color = env.layout.colors[2]
     assert run(env, prims.grasp(color)) is True and prims.holding() == color
     held_xy = env.scene_state().objects[color].position[:2]
+    predicted = prims.put_down_pose()  # where the probes' hybrid seed puts it (Eq. 7)
     res = run(env, prims.put_down())
-    assert res.ok and prims.holding() is None
-    p = env.scene_state().objects[color].position
+    assert res.ok and prims.holding() is None and prims.put_down_pose() is None
+    landed = env.scene_state().objects[color]
+    p = landed.position
     assert abs(p[2] - L.CUBE_HALF) < 0.005 and np.linalg.norm(p[:2] - held_xy) < 0.02
+    assert predicted.name == color and not is_displaced(landed, predicted, CoReConfig())
 
 
 def _approach_top(env, actions, g0):

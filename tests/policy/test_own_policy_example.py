@@ -60,6 +60,15 @@ def test_the_hook_refuses_a_missing_layer_and_an_unknown_pooling():
     assert torch.equal(hook.pooled(2), h[:, -2:].mean(dim=1))  # last call, last two tokens
     with pytest.raises(ValueError, match="steps must be one of"):
         hook.pooled(2, steps="first")
+    with pytest.raises(ValueError, match=r"tokens >= 6"):  # a chunk longer than the sequence
+        hook.pooled(6)
+    hook.clear()
+    net(x[:, 0])  # [N, D]: no token axis to pool over
+    with pytest.raises(ValueError, match=r"received a \(2, 4\) input"):
+        hook.pooled(1)
+    hook.clear()
+    net[1](input=h)  # a head called by keyword is hooked too
+    assert torch.equal(hook.pooled(5), h.mean(dim=1))
     hook.remove()
     hook.clear()
     net(x)

@@ -196,12 +196,26 @@ class Bank:
             raise ValueError(f"{path} is not a readable .npz calibration bank: {e}") from e
         if "meta" not in arrays:
             raise ValueError(f"{path} has no 'meta' entry: not a corevla calibration bank")
-        meta = json.loads(arrays["meta"].tobytes().decode("utf-8"))
+        try:
+            meta = json.loads(arrays["meta"].tobytes().decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: its 'meta' entry is not JSON ({e}): not a corevla calibration bank") from e
+        if not isinstance(meta, dict):
+            raise ValueError(f"{path}: its 'meta' entry is not a JSON object: not a corevla calibration bank")
         if meta.get("format") != BANK_FORMAT or meta.get("version") != BANK_VERSION:
             raise ValueError(
                 f"{path} has format {meta.get('format')!r} v{meta.get('version')}, expected "
                 f"{BANK_FORMAT!r} v{BANK_VERSION}; recalibrate with this corevla version"
             )
+        try:
+            return cls._from_arrays(path, arrays, meta)
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"{path}: the bank's metadata lacks or garbles {e}: the file is damaged or "
+                             "not written by Bank.save; recalibrate with `corevla calibrate`") from e
+
+    @classmethod
+    def _from_arrays(cls, path: Path, arrays: dict, meta: dict) -> "Bank":
+        """The bank that ``meta`` and the per-task arrays describe, each checked against the other."""
         d = int(meta["latent_dim"])
         tasks = {}
         for i, tm in enumerate(meta["tasks"]):
@@ -221,10 +235,14 @@ class Bank:
             if tm["has_band"]:
                 band = Band(mean=arr("band_mean"), scale=arr("band_scale"))
                 devs = arr("band_deviations")
+            tau, cal_scores, cal_lengths = float(tm["tau"]), arr("cal_scores"), tuple(tm["cal_lengths"])
+            if not np.isfinite(tau) or sum(cal_lengths) != len(cal_scores):
+                raise ValueError(f"{path}: task {tm['name']!r} has tau={tau} and {len(cal_scores)} calibration "
+                                 f"scores for episodes of {sum(cal_lengths)} queries: the file is damaged")
             tasks[tm["name"]] = TaskBank(
-                name=tm["name"], model=model, tau=float(tm["tau"]), cal_scores=arr("cal_scores"),
+                name=tm["name"], model=model, tau=tau, cal_scores=cal_scores,
                 fit_seeds=tuple(tm["fit_seeds"]), cal_seeds=tuple(tm["cal_seeds"]),
-                cal_lengths=tuple(tm["cal_lengths"]), band=band, band_deviations=devs,
+                cal_lengths=cal_lengths, band=band, band_deviations=devs,
             )
         c = meta["conformal"]
         return cls(
@@ -335,7 +353,9 @@ def fit_bank(
     if not episodes_by_task:
         raise ValueError("episodes_by_task is empty: no successful episodes to calibrate on")
     q = config.tau_quantile
-    min_cal_queries = math.ceil(1.0 / (1.0 - q) - 1e-9)
+    if not 0.0 < q <= 1.0:
+        raise ValueError(f"config.tau_quantile must be in (0, 1] (the paper's is 0.95), got {q}")
+    min_cal_queries = 1 if q == 1.0 else math.ceil(1.0 / (1.0 - q) - 1e-9)
     tasks: dict[str, TaskBank] = {}
     cal_episodes: dict[str, list[np.ndarray]] = {}
     fit_episodes: dict[str, list[np.ndarray]] = {}

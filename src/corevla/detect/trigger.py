@@ -15,8 +15,9 @@ Semantics (docs/detection.md):
 * ``reset()`` starts a new episode: query index 0, empty runs, no refractory;
 * a task the bank has no model for is an error (``unbanked="error"``, the default), or,
   with ``unbanked="skip"``, its queries are not scored: s_t = NaN in the history, no run
-  counts and no trigger fires under it, and ``unscored`` counts them (CoRe uses this for
-  a skill its policy never completes, so it has no successful rollouts to calibrate on).
+  counts and no trigger fires under it (only ``force`` still fires, reason "oracle"), and
+  ``unscored`` counts them (CoRe uses this for a skill its policy never completes, so it
+  has no successful rollouts to calibrate on). Their latents are still validated.
 """
 
 from __future__ import annotations
@@ -176,6 +177,7 @@ class Detector:
         TriggerEvent when the trigger fires. ``force`` makes this query trigger whatever
         its score (reason "oracle", unless the rule fires on its own here)."""
         if self.unbanked == "skip" and task not in self.scorers:
+            pool_latent(h, self.bank.latent_dim, self.bank.samples, f"task {task!r} query {self.t}")  # refuse bad input here too
             refractory = self.rule.in_refractory
             self.rule.skip(task)
             self.unscored += 1

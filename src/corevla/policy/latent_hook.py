@@ -28,10 +28,14 @@ class SuffixLatentHook:
                              f"{[n for n, _ in found] or 'none'}; pass the name of your action head's output layer")
         self.name = found[0][0]
         self._inputs: list[torch.Tensor] = []
-        self._handle = found[0][1].register_forward_pre_hook(self._keep)
+        self._handle = found[0][1].register_forward_pre_hook(self._keep, with_kwargs=True)
 
-    def _keep(self, module, args) -> None:
-        self._inputs.append(args[0].detach())
+    def _keep(self, module, args, kwargs) -> None:
+        x = args[0] if args else next(iter(kwargs.values()), None)
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{self.name} was called without a tensor input; the suffix latent is the "
+                            "tensor the action-decoding module receives: hook that module instead")
+        self._inputs.append(x.detach())
 
     def clear(self) -> None:
         self._inputs.clear()
@@ -43,6 +47,11 @@ class SuffixLatentHook:
             raise ValueError(f"steps must be one of {STEP_POOLS}, got {steps!r}")
         if not self._inputs:
             raise RuntimeError(f"the pre-hook on {self.name} never fired: the query did not decode actions through it")
+        x = self._inputs[-1]
+        if x.ndim != 3 or x.shape[1] < chunk_length:
+            raise ValueError(f"{self.name} received a {tuple(x.shape)} input; the suffix latent needs "
+                             f"[N, tokens >= {chunk_length}, D] (the chunk's action tokens last): hook the "
+                             "module that decodes the action tokens, or pass that head's chunk length")
         per_step = [x[:, -chunk_length:].float().mean(dim=1) for x in self._inputs]
         return per_step[-1] if steps == "last" else torch.stack(per_step).mean(dim=0)
 

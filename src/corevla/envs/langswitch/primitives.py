@@ -19,6 +19,7 @@ from corevla.envs.langswitch import layout as L
 from corevla.envs.langswitch.env import GRIPPER_CLOSED, GRIPPER_OPEN, LangSwitchEnv
 from corevla.envs.langswitch.planner import Actions, Planner, PlanningError
 from corevla.geometry import quat_to_matrix
+from corevla.types import ObjectPose
 
 SAFE_Z = 0.14  # transit height of the TCP (bins and cubes are below 0.06 m)
 HOVER = 0.07  # approach height above a grasp or release point
@@ -160,6 +161,15 @@ class Primitives:
         yield from self.pl.move_to(self.pl.down_pose(goal_tcp, closing), GRIPPER_CLOSED)
         yield from self.pl.gripper(GRIPPER_OPEN, RELEASE_STEPS, start=GRIPPER_CLOSED)
         yield from self.lift(SAFE_Z, GRIPPER_OPEN)
+
+    def put_down_pose(self) -> ObjectPose | None:
+        """Where :meth:`put_down` leaves the held cube: on the table below it, its yaw kept
+        (the fingers keep their axis); None when nothing is held."""
+        held = self.holding()
+        if held is None:
+            return None
+        p, q = self.cube_pose(held)
+        return ObjectPose(held, np.array([p[0], p[1], L.CUBE_HALF]), q)
 
     def put_down(self) -> Actions:
         """Put a held cube down on the table below where it is now (not counted as a restore)."""
