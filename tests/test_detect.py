@@ -335,6 +335,14 @@ def test_a_task_without_a_bank_is_an_error_or_goes_unscored(world):
     assert det.t == 0 and det.unscored == 0
 
 # ---- conformal band -----------------------------------------------------------------------
+def test_the_band_smoothing_stays_centred_on_short_episodes():
+    from corevla.detect.band import estimate_band
+
+    curves = [np.arange(4.0) + c for c in (-1.0, 0.0, 1.0, 2.0)]  # t_max = 4 < the 5-query window
+    band = estimate_band(curves)
+    assert np.allclose(band.mean[1:3], [1.5, 2.5])  # a centred average of a ramp is the ramp
+
+
 def test_conformal_band_tracks_time_varying_scores():
     rng = np.random.default_rng(8)
     params, eps = make_data(rng, n=50, lengths=(30, 50), growth=0.02)  # spread grows with t

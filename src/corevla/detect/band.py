@@ -78,7 +78,8 @@ def estimate_band(curves: list[np.ndarray]) -> Band:
         vals = np.array([c[t] for c in curves if len(c) > t])
         mean[t] = vals.mean()
         scale[t] = vals.std(ddof=1)
-    kernel = np.ones(min(SMOOTH_WINDOW, t_max))
+    width = min(SMOOTH_WINDOW, t_max)
+    kernel = np.ones(width - (width % 2 == 0))  # odd, so the average stays centred
     norm = np.convolve(np.ones(t_max), kernel, mode="same")
     mean = np.convolve(mean, kernel, mode="same") / norm
     scale = np.convolve(scale, kernel, mode="same") / norm
