@@ -149,7 +149,7 @@ def find_anchor(
     gated: list[int] = []
     for i in range(trace.start, len(trace)):
         f = trace[i]
-        prev = trace.predecessor(i) if i > trace.start else None
+        prev = trace[i - 1] if i > trace.start else None  # after a handoff: the anchor frame (docs/core.md)
         if not passes_gates(f, prev, half_extents, min_clearance):
             continue
         gated.append(i)

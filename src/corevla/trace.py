@@ -38,15 +38,9 @@ class TraceFrame:
 class Trace:
     frames: list[TraceFrame] = field(default_factory=list)
     start: int = 0  # index of the most recent recovery endpoint (scan start for the anchor)
-    resumed: set[int] = field(default_factory=set)  # first frames after a handoff
 
     def append(self, frame: TraceFrame) -> None:
         self.frames.append(frame)
-
-    def predecessor(self, i: int) -> TraceFrame | None:
-        """The query recorded just before frame ``i``; None for the first frame and for the
-        first frame after a handoff (realignment moved the scene after the frame before it)."""
-        return None if i == 0 or i in self.resumed else self.frames[i - 1]
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -60,4 +54,3 @@ class Trace:
             raise IndexError(f"anchor index {index} outside the trace (0..{len(self.frames) - 1})")
         del self.frames[index + 1 :]
         self.start = index
-        self.resumed = {i for i in self.resumed if i <= index} | {index + 1}

@@ -142,16 +142,17 @@ def test_the_refined_anchor_is_pulled_back_until_it_clears_every_object():
     assert always.h_star == 0 and np.allclose(always.q[:6], tr[2].scene.qpos[:6])
 
 
-def test_the_first_frame_after_a_handoff_is_not_compared_with_the_pre_recovery_scene():
+def test_the_first_frame_after_a_handoff_is_settled_only_where_the_anchor_scene_is_back():
     pol = ScriptedPolicy(step=0.01, onset_q=-1.0)  # diverges everywhere: the first admissible frame anchors
     tr = make_trace(n=3, held=lambda i: "red" if i == 1 else None)  # frame 1 (the anchor) is not admissible
     tr.truncate(1)
-    moved = dict(tr[1].scene.objects, red=cube("red", 0.2, 0.1))  # realignment moved red, then the query
     after = make_trace(n=2)
+    moved = dict(tr[1].scene.objects, red=cube("red", 0.2, 0.1))  # realignment left red off the anchor scene
     for f in after.frames:
         tr.append(dataclasses.replace(f, scene=dataclasses.replace(f.scene, objects=dict(moved))))
-    assert tr.predecessor(2) is None and tr.predecessor(3) is tr[2] and tr.predecessor(1) is tr[0]
     a = find_anchor(tr, pol, "old", "new", SIGMA, HALF, 0.09, noise_seed=0)
-    assert (a.kind, a.index) == ("start", 2)
-    tr.truncate(0)  # a later truncation forgets handoffs beyond it
-    assert tr.resumed == {1}
+    assert (a.kind, a.index) == ("start", 3)  # frame 2, the rejoin state, is compared with the anchor frame
+    back = make_trace(n=3, held=lambda i: "red" if i == 1 else None)
+    back.truncate(1)
+    back.append(make_trace(n=1)[0])  # the anchor's scene restored: the rejoin state is admissible
+    assert find_anchor(back, pol, "old", "new", SIGMA, HALF, 0.09, noise_seed=0).index == 2
