@@ -25,7 +25,7 @@ CONDITIONS = [
     ("Arm Collision (place)", (9, 17), "perturb_s33_s48_collision", "place+collision"),
     ("Scene Rearrangement (pick)", (4, 19), "perturb_s33_s48_rearrange", "pick+rearrange"),
 ]
-SWITCH_STORES = ("bare_s33_pairs_s42", "core_s33_pairs_s44")  # the At a glance stores (issue 7)
+SWITCH_STORES = ("bare_s33_pairs_s42", "core_s33_pairs_s54")  # the At a glance stores (issue 7)
 NOMINAL = ("noswitch_s33_four_seed1000_s40", {"pick": 19, "place": 19, "push": 20})  # paper: of 20
 
 

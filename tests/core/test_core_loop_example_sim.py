@@ -1,5 +1,5 @@
 """``examples/core_loop.py``: CoRe in a control loop of one's own gives the committed CoRe
-table's episode (results/core_s33_pairs_s44, place->push shallow, seed 2019) step for step."""
+table's episode (results/core_s33_pairs_s54, place->push shallow, seed 2019) step for step."""
 
 import importlib.util
 import json
@@ -15,7 +15,7 @@ def test_the_example_loop_repeats_the_eval_record(capsys):
     spec = importlib.util.spec_from_file_location("core_loop", ROOT / "examples" / "core_loop.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
-    stored = next(r for line in (ROOT / "results/core_s33_pairs_s44/episodes.jsonl").read_text().splitlines()
+    stored = next(r for line in (ROOT / "results/core_s33_pairs_s54/episodes.jsonl").read_text().splitlines()
                   if (r := json.loads(line))["task"] == "place-push" and r["timing"] == "shallow" and r["seed"] == 2019)
     info = example.run("place-push", "shallow", 2019)
     assert stored["success"] and info["success"]
