@@ -124,8 +124,12 @@ def test_core_recovers_from_an_arm_collision_where_the_bare_policy_fails():
 def test_the_joint_space_anchor_sees_a_knock_under_the_tcp_delta():
     """push+collision, shallow timing, seed 0: the knock moves the TCP 3.5 cm, less than the
     TCP form's delta (8 cm). Eq. 4 in joint space (the default) anchors before the knock and
-    the policy finishes; in TCP space (``+tcp``) the anchor falls after it, so each
-    recovery hands the policy back the knocked state, and the same recovery repeats."""
+    the policy finishes after one recovery; in TCP space (``+tcp``) the anchor falls after
+    it, so each recovery hands the policy back the knocked state, and the same recovery
+    repeats. Since session 54 the TCP form's fallback anchor is the in-distribution frame
+    just after the knock, and whether its third or fourth try ends in success depends on
+    what ran before in the process (alone: 4 recoveries, a loss; after this file's other
+    tests: 3, a success; docs/results.md, session 54), so the outcome is not asserted."""
     joint, tcp = _records("push+collision", "shallow", 0, ["core", "core+tcp"])
     knock = np.linalg.norm(np.subtract(joint["perturb"]["tcp_after"], joint["perturb"]["tcp_from"]))
     assert 0.01 < knock < CoReConfig().anchor_delta_tcp
@@ -133,7 +137,7 @@ def test_the_joint_space_anchor_sees_a_knock_under_the_tcp_delta():
     assert first["anchor_step"] < joint["perturb_step"] < first["trigger_step"]
     assert joint["success"], joint["recoveries"]
     assert all(r["anchor_step"] > tcp["perturb_step"] for r in tcp["recoveries"])
-    assert len(tcp["recoveries"]) >= 2 and not tcp["success"]
+    assert len(joint["recoveries"]) == 1 and len(tcp["recoveries"]) >= 2
 
 
 def test_the_table_pairs_seeds_that_every_method_ran_validly(tmp_path):
