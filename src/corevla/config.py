@@ -57,6 +57,12 @@ class CoReConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "CoReConfig":
+        """The config a stored ``to_dict`` describes (a bank's or a manifest's): fields this
+        corevla does not know are ignored, missing ones take their defaults."""
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
     def digest(self) -> str:
         """Short stable hash, recorded in manifests and banks. A field added after stores
         were written enters it only when it differs from its default, so those stores'

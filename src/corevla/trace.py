@@ -27,7 +27,6 @@ class TraceFrame:
     threshold: float | None = None  # tau_k at the query
     policy_step: int = -1  # policy control steps before the query (recovery motions excluded)
 
-
     @property
     def in_distribution(self) -> bool:
         """s_t <= tau_k, or not scored (no detector score recorded, or a task without a bank)."""

@@ -150,9 +150,8 @@ def with_quantile(bank: Bank, q: float) -> Bank:
         raise ValueError(f"a threshold quantile must be in (0, 1], got {q}")
     tasks = {k: replace(tb, tau=float(np.quantile(tb.cal_scores, q))) for k, tb in bank.tasks.items()}
     config = {**bank.config, "tau_quantile": float(q)}
-    known = {k: v for k, v in config.items() if k in CoReConfig.__dataclass_fields__}
     # the digest follows the config, so replace_tasks refuses to merge banks of two quantiles
-    return replace(bank, tasks=tasks, config=config, config_digest=CoReConfig(**known).digest())
+    return replace(bank, tasks=tasks, config=config, config_digest=CoReConfig.from_dict(config).digest())
 
 
 def sweep_quantiles(

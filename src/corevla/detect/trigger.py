@@ -133,8 +133,7 @@ class Detector:
             raise ValueError(f"unbanked must be one of {UNBANKED}, got {unbanked!r}")
         self.unbanked = unbanked
         if config is None:
-            known = CoReConfig.__dataclass_fields__
-            config = CoReConfig(**{k: v for k, v in bank.config.items() if k in known})
+            config = CoReConfig.from_dict(bank.config)
         bank.check_compatible(config=config)
         if threshold == "conformal" and not bank.conformal.available:
             raise ValueError(

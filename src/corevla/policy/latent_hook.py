@@ -47,9 +47,9 @@ class SuffixLatentHook:
             raise ValueError(f"steps must be one of {STEP_POOLS}, got {steps!r}")
         if not self._inputs:
             raise RuntimeError(f"the pre-hook on {self.name} never fired: the query did not decode actions through it")
-        x = self._inputs[-1]
-        if x.ndim != 3 or x.shape[1] < chunk_length:
-            raise ValueError(f"{self.name} received a {tuple(x.shape)} input; the suffix latent needs "
+        last = self._inputs[-1]
+        if last.ndim != 3 or last.shape[1] < chunk_length:
+            raise ValueError(f"{self.name} received a {tuple(last.shape)} input; the suffix latent needs "
                              f"[N, tokens >= {chunk_length}, D] (the chunk's action tokens last): hook the "
                              "module that decodes the action tokens, or pass that head's chunk length")
         per_step = [x[:, -chunk_length:].float().mean(dim=1) for x in self._inputs]

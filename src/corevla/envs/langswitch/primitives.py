@@ -179,10 +179,8 @@ class Primitives:
             yield from self.lift(SAFE_Z, GRIPPER_OPEN)
             return PrimitiveResult("put_down", True)
         self.handling = held
-        p, _ = self.cube_pose(held)
-        target = np.array([p[0], p[1], L.CUBE_HALF])
         try:
-            yield from self.release_at(held, target, drop=0.006)
+            yield from self.release_at(held, self.put_down_pose().position, drop=0.006)
         except PlanningError as e:
             yield from self.pl.gripper(GRIPPER_OPEN, RELEASE_STEPS)
             return PrimitiveResult("put_down", False, held, reason=f"planning failed: {e}")
